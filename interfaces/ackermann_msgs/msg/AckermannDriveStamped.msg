@@ -1,0 +1,3 @@
+# Time-stamped Ackermann drive command.
+std_msgs/Header header
+AckermannDrive drive

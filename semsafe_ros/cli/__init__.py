@@ -1,0 +1,51 @@
+"""`semsafe`: the offline command-line tool.
+
+Each subcommand lives in its own module ``semsafe_ros/cli/<name>.py`` with
+``add_parser(subparsers)`` that registers it (and sets ``func``). Modules
+import only argparse at the top level so that ``semsafe --help`` stays fast;
+heavy imports go inside the command's function.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# Order shown in --help. Add a module name here when adding a subcommand.
+SUBCOMMANDS = ['inspect', 'smoke']
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='semsafe',
+        description='SemSafe-3DGS offline tools: inspect maps, evaluate the safety barrier, '
+                    'benchmark, map RGB-D sequences, simulate, and play/record bags.',
+        epilog='Run "semsafe <command> --help" for the options of one command.')
+    parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
+    sub = parser.add_subparsers(dest='command', metavar='<command>')
+    for name in SUBCOMMANDS:
+        importlib.import_module(f'{__name__}.{name}').add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format='%(levelname)s %(name)s: %(message)s')
+    if not getattr(args, 'func', None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, ValueError) as e:
+        # Bad input is the user's to fix: one clear line, no traceback.
+        print(f'semsafe {args.command}: error: {e}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())
