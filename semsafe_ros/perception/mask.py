@@ -1,0 +1,137 @@
+"""The trajectory mask (paper eq. 10-11, DESIGN.md section 4).
+
+Along the nominal path P = {p_0..p_H} each waypoint gets a ball of radius
+
+    r_tau = r_min + beta_1 * exp(-beta_2 * max(min_i rho_i(p_tau), 0))
+
+and the masked set is every Gaussian whose mean lies in the union of the balls.
+Close to hazards (small min rho) the ball grows, so the robot looks further
+around the parts of its path that are tight. ``min rho`` is the safety core's
+certified culled minimum (:meth:`SafetyBarrier.min_rho`); this module only
+takes the numbers, so it does not need the barrier to be built.
+
+Clamping rho at 0: a waypoint inside an obstacle (rho < 0) would otherwise make
+the ball grow without bound (exp of a positive number); the radius is capped at
+r_min + beta_1, the value at contact.
+
+The planner's waypoints can be far apart; :func:`resample_path` inserts points
+so that consecutive waypoints are at most ``spacing`` apart, which makes the
+union of balls a tube of radius at least sqrt(r_min^2 - spacing^2/4) around
+the path instead of a string of beads.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class MaskParams:
+    """Mask radius r_tau = r_min + beta_1 exp(-beta_2 max(min rho, 0)), in scene units."""
+
+    r_min: float = 0.3       # [m] ball radius far from any hazard
+    beta_1: float = 0.5      # [m] extra radius at contact (min rho = 0)
+    beta_2: float = 2.0      # [1/m] decay of the extra radius with clearance
+    spacing: float = 0.15    # [m] waypoint spacing after resampling (<= r_min); 0: no resampling
+
+    def __post_init__(self):
+        if not (self.r_min > 0 and self.beta_1 >= 0 and self.beta_2 >= 0 and self.spacing >= 0):
+            raise ValueError(f'invalid MaskParams {self}: need r_min > 0, beta_1 >= 0, '
+                             'beta_2 >= 0, spacing >= 0')
+        if self.spacing > 2 * self.r_min:
+            raise ValueError(f'MaskParams.spacing {self.spacing} > 2 r_min {2 * self.r_min}: '
+                             'the balls along the path would not overlap')
+
+    def radii(self, min_rho) -> np.ndarray:
+        """(K,) mask radii from the (K,) certified min rho at the waypoints."""
+        rho = np.asarray(min_rho, dtype=np.float64)
+        if not np.all(np.isfinite(rho) | (rho == np.inf)):
+            raise ValueError('min rho along the path must not be NaN')
+        return self.r_min + self.beta_1 * np.exp(-self.beta_2 * np.maximum(rho, 0.0))
+
+
+def as_path(path) -> np.ndarray:
+    """A nominal path as a (K, 3) float array; rejects empty or non-finite input."""
+    P = np.asarray(path, dtype=np.float64)
+    if P.ndim == 1 and P.size == 3:
+        P = P[None, :]
+    if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] == 0:
+        raise ValueError(f'nominal path must be a (K, 3) array of waypoints, got shape {P.shape}')
+    if not np.isfinite(P).all():
+        raise ValueError('nominal path has non-finite waypoints')
+    return P
+
+
+def resample_path(path, spacing: float) -> np.ndarray:
+    """Insert waypoints so consecutive ones are at most ``spacing`` apart (keeps the originals)."""
+    P = as_path(path)
+    if spacing <= 0 or len(P) < 2:
+        return P
+    seg = np.diff(P, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / spacing).astype(int), 1)
+    # For segment k, points P_k + (j / n_k) seg_k for j = 0..n_k-1, then the last waypoint.
+    k = np.repeat(np.arange(len(seg)), n)
+    j = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    pts = P[k] + (j / n[k])[:, None] * seg[k]
+    return np.vstack([pts, P[-1:]])
+
+
+def straight_path(position, yaw: float, length: float = 2.0, spacing: float = 0.15) -> np.ndarray:
+    """The default nominal path: a straight segment of ``length`` ahead along ``yaw`` (level)."""
+    p0 = np.asarray(position, dtype=np.float64).reshape(3)
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    n = max(int(np.ceil(length / spacing)), 1) if spacing > 0 else 1
+    return p0 + np.linspace(0.0, length, n + 1)[:, None] * d
+
+
+def masked_indices(means: np.ndarray, path, radii, tree=None) -> np.ndarray:
+    """Sorted indices of the means inside the union of balls B(path_k, radii_k).
+
+    ``tree``: an optional ``scipy.spatial.cKDTree`` over ``means``, reused
+    across calls on the same map (building it is the expensive part).
+    """
+    from scipy.spatial import cKDTree
+    P = as_path(path)
+    r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (len(P),))
+    if not np.isfinite(r).all() or (r < 0).any():
+        raise ValueError('mask radii must be finite and >= 0')
+    if len(means) == 0:
+        return np.zeros(0, dtype=np.int64)
+    tree = cKDTree(means) if tree is None else tree
+    hits = tree.query_ball_point(P, r, return_sorted=False)
+    if len(hits) == 0:
+        return np.zeros(0, dtype=np.int64)
+    flat = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])
+    return np.unique(flat)
+
+
+class TrajectoryMask:
+    """Masked set of a map for nominal paths; keeps the KD-tree of the means between calls.
+
+    ``min_rho_fn``: P (K, 3) -> (K,) certified min rho, normally
+    ``SafetyBarrier(gmap, ...).min_rho``. Without it every ball has the contact
+    radius r_min + beta_1 (the conservative choice: a larger mask).
+    """
+
+    def __init__(self, means: np.ndarray, params: MaskParams = MaskParams(), min_rho_fn=None):
+        from scipy.spatial import cKDTree
+        self.means = np.asarray(means, dtype=np.float64).reshape(-1, 3)
+        self.params = params
+        self.min_rho_fn = min_rho_fn
+        self._tree = cKDTree(self.means) if len(self.means) else None
+
+    def balls(self, path):
+        """(waypoints (K, 3), radii (K,)) after resampling."""
+        P = resample_path(path, self.params.spacing)
+        rho = np.zeros(len(P)) if self.min_rho_fn is None else np.asarray(self.min_rho_fn(P))
+        if rho.shape != (len(P),):
+            raise ValueError(f'min_rho_fn returned shape {rho.shape}, expected ({len(P)},)')
+        return P, self.params.radii(rho)
+
+    def __call__(self, path) -> np.ndarray:
+        """Sorted indices of the masked Gaussians for ``path``."""
+        P, r = self.balls(path)
+        if self._tree is None:
+            return np.zeros(0, dtype=np.int64)
+        return masked_indices(self.means, P, r, tree=self._tree)
