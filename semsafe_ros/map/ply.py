@@ -116,7 +116,11 @@ def read_ply(path: str) -> GaussianMap:
 
 
 def _stack(cols, keys):
-    return np.stack([np.asarray(cols[k], dtype=np.float64) for k in keys], axis=1)
+    first = cols[keys[0]]
+    out = np.empty((len(first), len(keys)))
+    for j, k in enumerate(keys):
+        out[:, j] = cols[k]  # one strided read per column, converted in place to float64
+    return out
 
 
 def _map_from_columns(cols, path='<columns>') -> GaussianMap:
@@ -128,6 +132,8 @@ def _map_from_columns(cols, path='<columns>') -> GaussianMap:
     opacity = np.asarray(cols['opacity'], dtype=np.float64).copy()
     for name, arr in (('x/y/z', means), ('scale_*', log_scales), ('rot_*', quats),
                       ('f_dc_*', f_dc)):
+        if np.isfinite(arr.sum()):  # fast path: a finite sum means no NaN/inf anywhere
+            continue
         bad = ~np.isfinite(arr).all(axis=1)
         if bad.any():
             raise PlyError(f'{path}: {int(bad.sum())} Gaussians have NaN/inf in {name} '
@@ -138,7 +144,7 @@ def _map_from_columns(cols, path='<columns>') -> GaussianMap:
         log.warning('%s: %d infinite opacity logits clipped to +-20', path,
                     int(np.isinf(opacity).sum()))
         opacity = np.clip(opacity, -20.0, 20.0)
-    qn = np.linalg.norm(quats, axis=1)
+    qn = np.sqrt(np.einsum('ij,ij->i', quats, quats))
     if (qn < 1e-12).any():
         raise PlyError(f'{path}: {int((qn < 1e-12).sum())} zero quaternions '
                        f'(first at row {int(np.argmax(qn < 1e-12))})')
