@@ -1,0 +1,205 @@
+"""The unified safe-active CBF-QP (paper eq. 14) on piqp's dense solver.
+
+    min_{u, delta}  1/2 |u - u_ref|^2 + lambda_delta/2 delta^2
+    s.t.            a_s . u          >= b_s     (safety, never relaxed)
+                    a_p . u + delta  >= b_p     (perception, slack delta >= 0)
+                    u_min <= u <= u_max,  delta >= 0
+
+One :class:`CbfQpController` per robot: the piqp workspace is set up once
+with the problem's fixed sparsity (m + 1 variables, 2 rows) and each
+:meth:`CbfQpController.step` only calls ``update`` with the new vectors and
+rows, so nothing is re-allocated at 100 Hz. Without a perception barrier the
+perception row becomes ``delta >= -1`` (same workspace, never active). piqp is
+an interior-point method without a user-supplied primal warm start; reusing
+the factorisation workspace is what it offers.
+
+Every returned command is checked (bounds and safety row, with tolerance)
+before it leaves; when the safety row is infeasible over the input box, the
+solver fails, the check fails or any input is not finite, the controller
+returns the model's hardest braking input (steering toward the barrier's
+ascent direction where the model can) and says so in ``status``/``ok``. It
+never forwards u_ref unchecked.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import piqp
+
+from .dynamics import Dynamics
+from .rows import RowGains, perception_row, safety_row
+
+SOLVED = 'solved'
+INFEASIBLE = 'infeasible'          # safety row cannot hold anywhere in the input box
+SOLVER_FAILED = 'solver_failed'    # piqp returned a status other than solved
+CHECK_FAILED = 'check_failed'      # piqp's answer violated a bound or the safety row
+NAN_INPUT = 'nan_input'            # state, reference or barrier not finite: safe stop
+
+
+@dataclass
+class QpParams:
+    gains: RowGains = field(default_factory=RowGains)
+    lambda_delta: float = 10.0    # weight of the perception slack
+    tol: float = 1e-6             # feasibility tolerance of the post-solve check
+    dt: float = 0.01              # control period: bounds the braking fallback near rest
+    max_iter: int = 50
+
+    def __post_init__(self):
+        if not (self.lambda_delta > 0 and self.tol > 0 and self.dt > 0 and self.max_iter > 0):
+            raise ValueError(f'invalid QpParams {self}')
+
+
+@dataclass
+class QpResult:
+    u: np.ndarray                 # the command to apply (checked, or the braking fallback)
+    delta: float                  # perception slack
+    status: str
+    ok: bool                      # True iff u is the verified QP optimum
+    fallback_used: bool
+    stop: bool                    # the state was not usable: downstream should command zero speed
+    h_s: float
+    h_p: Optional[float]
+    active: tuple                 # names of active constraints: 'safety', 'perception', 'u_min[j]', 'u_max[j]'
+    solve_ms: float               # piqp update + solve, wall clock
+    step_ms: float                # whole step: rows, solve, check
+    iterations: int
+    u_ref: np.ndarray
+    safety_margin: float          # a_s . u - b_s at the returned u (>= 0 when the row holds)
+
+
+def _finite(*arrays) -> bool:
+    for a in arrays:
+        if a is None:
+            continue
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            return False
+    return True
+
+
+def unpack_safety(safety):
+    """(h, grad, hess) from a tuple or a BarrierValue (whose certified ``bound_low`` is used as h)."""
+    if hasattr(safety, 'bound_low'):
+        return float(safety.bound_low), np.asarray(safety.grad, float), np.asarray(safety.hessian, float)
+    h, grad, hess = safety
+    return float(h), np.asarray(grad, float), np.asarray(hess, float)
+
+
+class CbfQpController:
+    """Safety filter for one dynamics model; call :meth:`step` every control period."""
+
+    def __init__(self, dynamics: Dynamics, params: Optional[QpParams] = None):
+        self.dyn = dynamics
+        self.params = params or QpParams()
+        m = dynamics.m
+        self._m = m
+        self._P = np.asfortranarray(np.diag(np.r_[np.ones(m), self.params.lambda_delta]))
+        self._c = np.zeros(m + 1)
+        self._G = np.zeros((2, m + 1), order='F')
+        self._G[1, m] = 1.0                      # the slack enters the perception row only
+        # Lower bounds stay finite: piqp fixes which bounds exist at setup time. Without a
+        # perception barrier its row reads delta >= -1, never active.
+        self._hl = np.array([0.0, -1.0])
+        self._hu = np.array([np.inf, np.inf])
+        self._xl = np.zeros(m + 1)
+        self._xu = np.full(m + 1, np.inf)
+        self._solver = piqp.DenseSolver()
+        s = self._solver.settings
+        s.verbose = False
+        s.max_iter = self.params.max_iter
+        lo, hi = dynamics.input_bounds(np.zeros(dynamics.n))
+        self._xl[:m], self._xu[:m] = lo, hi
+        self._solver.setup(self._P, self._c, None, None, self._G, self._hl, self._hu, self._xl, self._xu)
+
+    # --- fallback ---------------------------------------------------------------------------
+    def _fallback(self, x, grad, status, u_ref, h_s, h_p, t0, stop=False, solve_ms=0.0, iters=0,
+                  a_s=None, b_s=None):
+        ascent = grad if grad is not None and _finite(grad) else None
+        if _finite(x):
+            u = self.dyn.brake_input(x, ascent=ascent, dt=self.params.dt)
+            lo, hi = self.dyn.input_bounds(x)
+            u = np.clip(u, lo, hi)
+        else:
+            u = np.zeros(self._m)
+        margin = float(a_s @ u - b_s) if a_s is not None and _finite(a_s, b_s) else float('nan')
+        return QpResult(u=u, delta=0.0, status=status, ok=False, fallback_used=True, stop=stop,
+                        h_s=h_s, h_p=h_p, active=(), solve_ms=solve_ms,
+                        step_ms=(time.perf_counter() - t0) * 1e3, iterations=iters,
+                        u_ref=np.asarray(u_ref, float), safety_margin=margin)
+
+    # --- one control step -------------------------------------------------------------------
+    def step(self, x, u_ref, safety, perception=None) -> QpResult:
+        """Filter u_ref at state x.
+
+        safety: (h_s, grad (3,), hess (3,3)) w.r.t. the position, or a BarrierValue.
+        perception: None or (h_p, grad w.r.t. (x, y, z, yaw)).
+        """
+        t0 = time.perf_counter()
+        m, tol = self._m, self.params.tol
+        x = np.asarray(x, dtype=float)
+        u_ref = np.asarray(u_ref, dtype=float).reshape(-1)
+        h, grad, hess = unpack_safety(safety)
+        h_p, grad_p = (None, None) if perception is None else (float(perception[0]),
+                                                               np.asarray(perception[1], float))
+        if x.shape != (self.dyn.n,) or u_ref.shape != (m,):
+            raise ValueError(f'{self.dyn.name}: expected x of shape ({self.dyn.n},) and u_ref of '
+                             f'shape ({m},), got {x.shape} and {u_ref.shape}')
+        if not _finite(x, u_ref, h, grad, hess, h_p, grad_p):
+            return self._fallback(x, grad, NAN_INPUT, u_ref, h, h_p, t0, stop=True)
+
+        a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
+        lo, hi = self.dyn.input_bounds(x)
+        # Best achievable a_s . u over the box: if it is short of b_s no input keeps the row.
+        best = float(np.sum(np.maximum(a_s * lo, a_s * hi)))
+        if best < b_s - tol:
+            return self._fallback(x, grad, INFEASIBLE, u_ref, h, h_p, t0, a_s=a_s, b_s=b_s)
+
+        G, hl = self._G, self._hl
+        G[0, :m] = a_s
+        hl[0] = b_s
+        if perception is not None:
+            a_p, b_p = perception_row(self.dyn, x, h_p, grad_p, self.params.gains)
+            G[1, :m] = a_p
+            hl[1] = b_p
+        else:
+            G[1, :m] = 0.0
+            hl[1] = -1.0
+        self._c[:m] = -u_ref
+        self._xl[:m], self._xu[:m] = lo, hi
+
+        ts = time.perf_counter()
+        self._solver.update(c=self._c, G=G, h_l=hl, x_l=self._xl, x_u=self._xu)
+        status = self._solver.solve()
+        solve_ms = (time.perf_counter() - ts) * 1e3
+        res = self._solver.result
+        iters = int(res.info.iter)
+        if status != piqp.PIQP_SOLVED:
+            return self._fallback(x, grad, SOLVER_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
+                                  iters=iters, a_s=a_s, b_s=b_s)
+        z = np.array(res.x)
+        u, delta = np.clip(z[:m], lo, hi), max(float(z[m]), 0.0)
+        margin = float(a_s @ u - b_s)
+        scale = 1.0 + abs(b_s) + float(np.abs(a_s).sum())
+        if not (_finite(u) and margin >= -tol * scale and np.all(np.abs(z[:m] - u) <= 1e-5 * (1 + np.abs(u)))):
+            return self._fallback(x, grad, CHECK_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
+                                  iters=iters, a_s=a_s, b_s=b_s)
+
+        act_tol = 1e-5 * scale
+        active = []
+        if margin <= act_tol:
+            active.append('safety')
+        if perception is not None and (delta > 1e-6 or float(G[1, :m] @ u) + delta - hl[1] <= act_tol):
+            active.append('perception')
+        span = np.maximum(hi - lo, 1e-12)
+        for j in range(m):
+            if u[j] - lo[j] <= 1e-6 * span[j]:
+                active.append(f'u_min[{j}]')
+            elif hi[j] - u[j] <= 1e-6 * span[j]:
+                active.append(f'u_max[{j}]')
+        return QpResult(u=u, delta=delta, status=SOLVED, ok=True, fallback_used=False, stop=False,
+                        h_s=h, h_p=h_p, active=tuple(active), solve_ms=solve_ms,
+                        step_ms=(time.perf_counter() - t0) * 1e3, iterations=iters,
+                        u_ref=u_ref, safety_margin=margin)

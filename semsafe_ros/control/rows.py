@@ -1,0 +1,108 @@
+"""CBF constraint rows ``a . u >= b`` for each dynamics model (paper eq. 8, 13; DESIGN.md section 5).
+
+The safety barrier h_s(p) is given by its value, gradient and Hessian with
+respect to the robot position p (3D). The perception barrier h_p(p, yaw) is
+given by its value and its gradient with respect to the pose (x, y, z, yaw).
+Derivations are in docs/control.md; in short, with e = (cos th, sin th),
+e_perp = (-sin th, cos th), g = grad h_s, H = hess h_s:
+
+- double integrator (relative degree 2, exponential HOCBF with gains k1, k2):
+  ``g.u >= -(v^T H v + (k1+k2) g.v + k1 k2 h)``
+- unicycle (relative degree 1): ``(g.e) v >= -gamma h``
+- Ackermann with acceleration input (relative degree 2 in a, HOCBF):
+  ``(g.e) a + (g.e_perp) v^2/L tan(steer) >= -(v^2 e^T H e + (k1+k2) v g.e + k1 k2 h)``
+
+Perception rows are relative degree 1 in the steering/turn-rate input for the
+ground robots (the camera turns with the robot, so the yaw derivative enters
+through omega or v tan(steer)/L). For the double integrator (no yaw state) the
+yaw component is unused and the soft row is the HOCBF of h_p with its Hessian
+neglected (h_p comes with a gradient only); it is relaxed by the slack anyway.
+All class-K functions are linear; gains are in :class:`RowGains`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import Ackermann, DoubleIntegrator, Dynamics, Unicycle
+
+
+@dataclass
+class RowGains:
+    gamma_s: float = 1.0    # relative-degree-1 safety gain (unicycle)  [1/s]
+    k1: float = 2.0         # HOCBF gains (double integrator, Ackermann): poles at -k1, -k2 [1/s]
+    k2: float = 2.0
+    gamma_p: float = 1.0    # perception gain (ground robots) [1/s]
+    k1_p: float = 1.0       # perception HOCBF gains (double integrator) [1/s]
+    k2_p: float = 1.0
+
+    def __post_init__(self):
+        for k, v in vars(self).items():
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f'RowGains.{k} must be a finite positive number, got {v!r}')
+
+
+def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
+    """(a, b) with the safety condition a . u >= b at state x."""
+    grad = np.asarray(grad, dtype=float)
+    if isinstance(dyn, DoubleIntegrator):
+        v = np.asarray(x[3:6], dtype=float)
+        hess = np.asarray(hess, dtype=float)
+        hdot = float(grad @ v)
+        b = -(float(v @ hess @ v) + (gains.k1 + gains.k2) * hdot + gains.k1 * gains.k2 * h)
+        return grad.copy(), b
+    c, s = math.cos(x[2]), math.sin(x[2])
+    ge = grad[0] * c + grad[1] * s
+    if isinstance(dyn, Unicycle):
+        return np.array([ge, 0.0]), -gains.gamma_s * h
+    if isinstance(dyn, Ackermann):
+        v = float(x[3])
+        hess = np.asarray(hess, dtype=float)
+        gp = -grad[0] * s + grad[1] * c
+        eHe = hess[0, 0] * c * c + 2.0 * hess[0, 1] * c * s + hess[1, 1] * s * s
+        a = np.array([ge, gp * v * v / dyn.wheelbase])
+        b = -(v * v * eHe + (gains.k1 + gains.k2) * v * ge + gains.k1 * gains.k2 * h)
+        return a, b
+    raise TypeError(f'no safety row for dynamics {type(dyn).__name__}')
+
+
+def perception_row(dyn: Dynamics, x, h_p: float, grad_pose, gains: RowGains):
+    """(a, b) with the perception condition a . u + delta >= b (delta >= 0 is the QP's slack)."""
+    gp = np.asarray(grad_pose, dtype=float)
+    if gp.shape != (4,):
+        raise ValueError(f'perception gradient must be (x, y, z, yaw), got shape {gp.shape}')
+    if isinstance(dyn, DoubleIntegrator):
+        v = np.asarray(x[3:6], dtype=float)
+        b = -((gains.k1_p + gains.k2_p) * float(gp[:3] @ v) + gains.k1_p * gains.k2_p * h_p)
+        return gp[:3].copy(), b
+    c, s = math.cos(x[2]), math.sin(x[2])
+    ge = gp[0] * c + gp[1] * s
+    if isinstance(dyn, Unicycle):
+        return np.array([ge, gp[3]]), -gains.gamma_p * h_p
+    if isinstance(dyn, Ackermann):
+        v = float(x[3])
+        return np.array([0.0, gp[3] * v / dyn.wheelbase]), -gains.gamma_p * h_p - ge * v
+    raise TypeError(f'no perception row for dynamics {type(dyn).__name__}')
+
+
+def barrier_rates(dyn: Dynamics, x, u, grad, hess=None):
+    """(h_dot, h_ddot) of a position barrier along x_dot = f + g u (h_ddot None for rel. degree 1).
+
+    Used by tests and diagnostics to check the rows against finite differences.
+    """
+    grad = np.asarray(grad, dtype=float)
+    if isinstance(dyn, DoubleIntegrator):
+        v = np.asarray(x[3:6], dtype=float)
+        return float(grad @ v), float(v @ np.asarray(hess) @ v + grad @ np.asarray(u))
+    c, s = math.cos(x[2]), math.sin(x[2])
+    if isinstance(dyn, Unicycle):
+        return float((grad[0] * c + grad[1] * s) * u[0]), None
+    if isinstance(dyn, Ackermann):
+        v = float(x[3])
+        hess = np.asarray(hess, dtype=float)
+        eHe = hess[0, 0] * c * c + 2.0 * hess[0, 1] * c * s + hess[1, 1] * s * s
+        ge, gp = grad[0] * c + grad[1] * s, -grad[0] * s + grad[1] * c
+        return v * ge, float(v * v * eHe + ge * u[0] + gp * v * v * u[1] / dyn.wheelbase)
+    raise TypeError(type(dyn).__name__)
