@@ -1,0 +1,367 @@
+"""Differentiable RGB-D Gaussian splatting in pure torch (CPU; CUDA when present).
+
+The model is the 3DGS rasteriser (Kerbl et al. 2023), written as batched tensor
+ops so that autograd differentiates it w.r.t. every Gaussian parameter and the
+camera pose:
+
+1. cull: Gaussians in front of the camera (near < z < far), opacity >= 1/255,
+   whose 3D bound can reach the image;
+2. EWA projection: ``Sigma_2d = J W Sigma W^T J^T + blur I`` with J the pinhole
+   Jacobian at the camera-frame mean and W the world-to-camera rotation;
+3. depth sort (by camera z), and a per-Gaussian pixel box that provably holds
+   every pixel where ``alpha >= 1/255`` (opacity-aware radius);
+4. (pixel, Gaussian) pairs inside those boxes, generated in bands of image rows
+   so that memory stays bounded; pairs with alpha < 1/255 are dropped;
+5. front-to-back compositing per pixel: ``alpha = min(0.99, o exp(-q/2))``,
+   ``T_k = prod_{j<k} (1 - alpha_j)`` as a segmented cumulative sum of
+   ``log(1 - alpha)`` (float64 accumulation), weights ``w_k = T_k alpha_k``.
+
+Outputs: colour ``sum w c + (1 - A) bg``, silhouette ``A = sum w`` and the
+expected depth ``sum w z / A`` (0 where A = 0), plus per-Gaussian visibility
+``sum_pixels w`` (the depth-tested weight used by the labeller and mapper).
+The pair lists of step 4-5 are reused by :mod:`semsafe_ros.render.information`
+for the analytic Fisher blocks, so there is a single compositing model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from .camera import PinholeCamera
+
+ALPHA_MIN = 1.0 / 255.0   # contributions below this are skipped (as in 3DGS)
+ALPHA_MAX = 0.99          # per-Gaussian alpha clamp (keeps log(1 - alpha) finite)
+DEFAULT_BLUR = 0.3        # low-pass dilation of the 2D covariance [px^2] (3DGS)
+DEFAULT_MAX_PAIRS = 3_000_000  # pairs composited per band (bounds memory)
+
+
+def default_device() -> torch.device:
+    return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+
+
+@dataclass
+class RenderResult:
+    color: torch.Tensor      # (H, W, 3)
+    depth: torch.Tensor      # (H, W) expected depth [m], 0 where nothing was rendered
+    alpha: torch.Tensor      # (H, W) accumulated opacity (silhouette)
+    ids: torch.Tensor        # (K,) long: input indices of Gaussians that touch >= 1 pixel
+    weights: torch.Tensor    # (K,) sum over pixels of T*alpha for those Gaussians
+    num_pairs: int = 0       # composited (pixel, Gaussian) pairs
+    pairs: Optional['PixelContributions'] = None  # with return_pairs=True
+
+    def visibility(self, n: int) -> torch.Tensor:
+        """Per-Gaussian visibility weight for all ``n`` input Gaussians (0 where unseen)."""
+        out = torch.zeros(n, dtype=self.weights.dtype, device=self.weights.device)
+        return out.index_put((self.ids,), self.weights.detach())
+
+
+@dataclass
+class PixelContributions:
+    """Every composited (pixel, Gaussian) pair: which Gaussian a pixel's value came from."""
+    gaussian: torch.Tensor   # (P,) long input index of the Gaussian
+    pixel: torch.Tensor      # (P,) long flat pixel index v * width + u
+    weight: torch.Tensor     # (P,) T*alpha (sums to the pixel's alpha)
+
+
+# ---------------------------------------------------------------------------
+# projection
+# ---------------------------------------------------------------------------
+@dataclass
+class Projected:
+    """Culled, projected, depth-sorted Gaussians (index k = depth rank)."""
+    ids: torch.Tensor        # (K,) input index
+    pc: torch.Tensor         # (K, 3) camera-frame mean
+    mean2d: torch.Tensor     # (K, 2) pixel coordinates
+    conic: torch.Tensor      # (K, 3) inverse 2D covariance (a, b, c): q = a dx^2 + 2 b dx dy + c dy^2
+    cov_cam: torch.Tensor    # (K, 3, 3) camera-frame 3D covariance
+    opacity: torch.Tensor    # (K,)
+    colors: torch.Tensor     # (K, 3)
+    box: torch.Tensor        # (K, 4) long x0, x1, y0, y1 (inclusive, clipped to the image)
+    R: torch.Tensor          # (3, 3) camera-to-world rotation
+    camera: PinholeCamera
+
+
+def pose_tensor(cam_to_world, dtype, device) -> torch.Tensor:
+    if isinstance(cam_to_world, torch.Tensor):
+        T = cam_to_world.to(dtype=dtype, device=device)
+    else:
+        T = torch.as_tensor(np.asarray(cam_to_world, dtype=np.float64), dtype=dtype, device=device)
+    if T.shape != (4, 4):
+        raise ValueError(f'cam_to_world must be 4x4, got shape {tuple(T.shape)}')
+    if not torch.isfinite(T.detach()).all():
+        raise ValueError('cam_to_world has non-finite entries')
+    return T
+
+
+def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
+    """(N, 4) quaternions wxyz (normalised here) -> (N, 3, 3)."""
+    q = q / q.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=1).view(-1, 3, 3)
+
+
+def _check_inputs(means, quats, log_scales, opacity, colors):
+    n = means.shape[0]
+    shapes = {'means': (means, (n, 3)), 'quats': (quats, (n, 4)), 'log_scales': (log_scales, (n, 3)),
+              'opacity': (opacity, (n,)), 'colors': (colors, (n, 3))}
+    for name, (t, want) in shapes.items():
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f'render: {name} must be a torch tensor')
+        if tuple(t.shape) != want:
+            raise ValueError(f'render: {name} has shape {tuple(t.shape)}, expected {want}')
+        if not torch.isfinite(t.detach()).all():
+            raise ValueError(f'render: {name} has non-finite values')
+
+
+def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam_to_world,
+            near=0.05, far=50.0, blur=DEFAULT_BLUR) -> Projected:
+    """Cull, EWA-project and depth-sort; differentiable w.r.t. all inputs and the pose."""
+    _check_inputs(means, quats, log_scales, opacity, colors)
+    if not (0 < near < far):
+        raise ValueError(f'need 0 < near < far, got near={near}, far={far}')
+    dtype, device = means.dtype, means.device
+    T = pose_tensor(cam_to_world, dtype, device)
+    R, t = T[:3, :3], T[:3, 3]
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    W_, H_ = camera.width, camera.height
+
+    with torch.no_grad():  # cheap conservative cull on all Gaussians
+        pc = (means - t) @ R
+        z = pc[:, 2]
+        r3 = 3.5 * torch.exp(log_scales.max(dim=1).values)  # 3D radius covering alpha >= 1/255
+        zc = z.clamp_min(near)
+        u = fx * pc[:, 0] / zc + cx
+        v = fy * pc[:, 1] / zc + cy
+        ru = fx * r3 / zc + 1.0
+        rv = fy * r3 / zc + 1.0
+        # 3DGS keeps the EWA Jacobian well-conditioned with a guard band of 1.3x the FOV
+        lim_x = 1.3 * max(cx + 0.5, W_ - 0.5 - cx) / fx
+        lim_y = 1.3 * max(cy + 0.5, H_ - 0.5 - cy) / fy
+        keep = ((z > near) & (z < far) & (opacity >= ALPHA_MIN)
+                & (u + ru >= -0.5) & (u - ru <= W_ - 0.5) & (v + rv >= -0.5) & (v - rv <= H_ - 0.5)
+                & ((pc[:, 0] / zc).abs() <= lim_x) & ((pc[:, 1] / zc).abs() <= lim_y))
+        ids = torch.nonzero(keep).squeeze(1)
+        ids = ids[torch.argsort(z[ids], stable=True)]  # front to back
+
+    mu, o, col = means[ids], opacity[ids], colors[ids]
+    pc = (mu - t) @ R                                   # (K, 3) camera frame
+    Rg = quat_to_rotmat(quats[ids])
+    S2 = torch.exp(2.0 * log_scales[ids])
+    cov_w = (Rg * S2[:, None, :]) @ Rg.transpose(1, 2)  # R diag(s^2) R^T
+    cov_c = R.T @ cov_w @ R                             # W Sigma W^T, W = R^T
+    x, y, z = pc.unbind(1)
+    iz = 1.0 / z
+    zero = torch.zeros_like(z)
+    J = torch.stack([fx * iz, zero, -fx * x * iz * iz,
+                     zero, fy * iz, -fy * y * iz * iz], dim=1).view(-1, 2, 3)
+    cov2 = J @ cov_c @ J.transpose(1, 2)
+    a = cov2[:, 0, 0] + blur
+    b = cov2[:, 0, 1]
+    c = cov2[:, 1, 1] + blur
+    det = (a * c - b * b).clamp_min(1e-12)
+    conic = torch.stack([c / det, -b / det, a / det], dim=1)
+    mean2d = torch.stack([fx * x * iz + cx, fy * y * iz + cy], dim=1)
+
+    with torch.no_grad():  # pixel box holding every pixel with alpha >= ALPHA_MIN
+        mid = 0.5 * (a + c)
+        lam = mid + torch.sqrt((mid * mid - det).clamp_min(0.0))
+        k = torch.sqrt(2.0 * torch.log((o.clamp(max=ALPHA_MAX) / ALPHA_MIN).clamp_min(1.0)))
+        rad = k * torch.sqrt(lam)
+        x0 = torch.ceil(mean2d[:, 0] - rad).clamp(min=0)
+        x1 = torch.floor(mean2d[:, 0] + rad).clamp(max=W_ - 1)
+        y0 = torch.ceil(mean2d[:, 1] - rad).clamp(min=0)
+        y1 = torch.floor(mean2d[:, 1] + rad).clamp(max=H_ - 1)
+        box = torch.stack([x0, x1, y0, y1], dim=1).long()
+        ok = (box[:, 0] <= box[:, 1]) & (box[:, 2] <= box[:, 3])
+    if not bool(ok.all()):
+        sel = torch.nonzero(ok).squeeze(1)
+        ids, pc, mean2d, conic, cov_c, o, col, box = (
+            ids[sel], pc[sel], mean2d[sel], conic[sel], cov_c[sel], o[sel], col[sel], box[sel])
+    return Projected(ids, pc, mean2d, conic, cov_c, o, col, box, R, camera)
+
+
+# ---------------------------------------------------------------------------
+# rasterisation in bands of rows
+# ---------------------------------------------------------------------------
+def row_bands(proj: Projected, max_pairs: int) -> List[tuple]:
+    """Split the image rows into bands whose (pixel, Gaussian) box pairs stay near max_pairs."""
+    H = proj.camera.height
+    box = proj.box
+    if box.shape[0] == 0:
+        return []
+    wdt = (box[:, 1] - box[:, 0] + 1)
+    diff = torch.zeros(H + 1, dtype=torch.long, device=box.device)
+    diff.index_add_(0, box[:, 2], wdt)
+    diff.index_add_(0, box[:, 3] + 1, -wdt)
+    per_row = torch.cumsum(diff[:H], 0).cpu().numpy()
+    bands, start, acc = [], 0, 0
+    for r in range(H):
+        if acc > 0 and acc + per_row[r] > max_pairs:
+            bands.append((start, r))
+            start, acc = r, 0
+        acc += int(per_row[r])
+    bands.append((start, H))
+    return bands
+
+
+@dataclass
+class BandPairs:
+    """Composited pairs of one band, sorted by pixel then depth."""
+    k: torch.Tensor          # (P,) depth rank of the Gaussian (index into Projected)
+    pix: torch.Tensor        # (P,) flat pixel index in the full image
+    seg: torch.Tensor        # (P,) 0..S-1 segment (= pixel) id within the band
+    seg_pix: torch.Tensor    # (S,) flat pixel index of each segment
+    d: torch.Tensor          # (P, 2) pixel minus projected mean
+    alpha: torch.Tensor      # (P,) clamped alpha
+    unclamped: torch.Tensor  # (P,) bool: alpha below the clamp (has a gradient)
+    T: torch.Tensor          # (P,) transmittance before this Gaussian
+    w: torch.Tensor          # (P,) T * alpha
+
+
+def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+    """Inclusive cumulative sum along dim 0 restarting at each segment (float64 accumulation)."""
+    cs = torch.cumsum(x.double(), 0)
+    base = (cs - x.double())[first]  # exclusive prefix at each segment start
+    return (cs - base[seg]).to(x.dtype)
+
+
+def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
+    W = proj.camera.width
+    box = proj.box
+    dev = box.device
+    with torch.no_grad():
+        sel = torch.nonzero((box[:, 2] < r1) & (box[:, 3] >= r0)).squeeze(1)
+        if sel.numel() == 0:
+            return None
+        bx0, bx1 = box[sel, 0], box[sel, 1]
+        by0, by1 = box[sel, 2].clamp(min=r0), box[sel, 3].clamp(max=r1 - 1)
+        bw = bx1 - bx0 + 1
+        cnt = bw * (by1 - by0 + 1)
+        total = int(cnt.sum())
+        rep = torch.repeat_interleave(torch.arange(sel.numel(), device=dev), cnt)
+        off = torch.arange(total, device=dev) - torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
+        k = sel[rep]
+        px = bx0[rep] + off % bw[rep]
+        py = by0[rep] + torch.div(off, bw[rep], rounding_mode='floor')
+        del rep, off
+    dtype = proj.mean2d.dtype
+    d = torch.stack([px.to(dtype), py.to(dtype)], dim=1) - proj.mean2d[k]
+    cn = proj.conic[k]
+    q = cn[:, 0] * d[:, 0] ** 2 + 2.0 * cn[:, 1] * d[:, 0] * d[:, 1] + cn[:, 2] * d[:, 1] ** 2
+    raw = proj.opacity[k] * torch.exp(-0.5 * q)
+    with torch.no_grad():
+        keep = torch.nonzero(raw >= ALPHA_MIN).squeeze(1)
+        if keep.numel() == 0:
+            return None
+        pix = py[keep] * W + px[keep]
+        # pairs were generated in depth order, so a stable sort by pixel keeps it per pixel
+        pix, order = torch.sort(pix, stable=True)
+        keep = keep[order]
+        first = torch.ones_like(pix, dtype=torch.bool)
+        first[1:] = pix[1:] != pix[:-1]
+        seg = torch.cumsum(first.long(), 0) - 1
+        seg_pix = pix[first]
+    k, d, raw = k[keep], d[keep], raw[keep]
+    unclamped = raw < ALPHA_MAX
+    alpha = raw.clamp(max=ALPHA_MAX)
+    l = torch.log1p(-alpha)
+    T = torch.exp(segment_cumsum(l, seg, first) - l)
+    return BandPairs(k, pix, seg, seg_pix, d, alpha, unclamped, T, T * alpha)
+
+
+def segment_sum(x: torch.Tensor, seg: torch.Tensor, n: int) -> torch.Tensor:
+    out = torch.zeros((n,) + tuple(x.shape[1:]), dtype=x.dtype, device=x.device)
+    return out.index_add(0, seg, x)
+
+
+# ---------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------
+def render(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam_to_world,
+           near=0.05, far=50.0, background=None, blur=DEFAULT_BLUR, return_pairs=False,
+           max_pairs=DEFAULT_MAX_PAIRS) -> RenderResult:
+    """Render colour, expected depth and silhouette of Gaussians seen by ``camera``.
+
+    Tensors: means (N,3) world, quats (N,4) wxyz (normalised here), log_scales (N,3),
+    opacity (N,) in [0,1] (already through the sigmoid), colors (N,3) RGB in [0,1].
+    ``cam_to_world`` is a 4x4 (numpy or torch; a torch pose with requires_grad gets a
+    gradient). ``background`` is an RGB triple (default black). Differentiable w.r.t.
+    all tensor inputs; the cull, sort and pair selection are piecewise constant.
+    """
+    proj = project(means, quats, log_scales, opacity, colors, camera, cam_to_world, near, far, blur)
+    dtype, device = means.dtype, means.device
+    HW = camera.num_pixels
+    bg = (torch.zeros(3, dtype=dtype, device=device) if background is None
+          else torch.as_tensor(background, dtype=dtype, device=device).reshape(3))
+    A = torch.zeros(HW, dtype=dtype, device=device)
+    Cw = torch.zeros(HW, 3, dtype=dtype, device=device)
+    Uz = torch.zeros(HW, dtype=dtype, device=device)
+    vis = torch.zeros(proj.ids.shape[0], dtype=dtype, device=device)
+    num_pairs = 0
+    pair_lists = []
+    for r0, r1 in row_bands(proj, max_pairs):
+        bp = band_pairs(proj, r0, r1)
+        if bp is None:
+            continue
+        num_pairs += bp.k.shape[0]
+        A = A.index_add(0, bp.pix, bp.w)
+        Cw = Cw.index_add(0, bp.pix, bp.w[:, None] * proj.colors[bp.k])
+        Uz = Uz.index_add(0, bp.pix, bp.w * proj.pc[bp.k, 2])
+        vis = vis.index_add(0, bp.k, bp.w)
+        if return_pairs:
+            pair_lists.append((proj.ids[bp.k], bp.pix, bp.w.detach()))
+    has = A > 1e-10
+    depth = torch.where(has, Uz / torch.where(has, A, torch.ones_like(A)), torch.zeros_like(A))
+    color = Cw + (1.0 - A)[:, None] * bg
+    H, W = camera.height, camera.width
+    seen = vis.detach() > 0
+    pairs = None
+    if return_pairs:
+        if pair_lists:
+            g, p, w = (torch.cat(z) for z in zip(*pair_lists))
+        else:
+            g = p = torch.zeros(0, dtype=torch.long, device=device)
+            w = torch.zeros(0, dtype=dtype, device=device)
+        pairs = PixelContributions(g, p, w)
+    return RenderResult(color.view(H, W, 3), depth.view(H, W), A.view(H, W), proj.ids[seen],
+                        vis[seen], num_pairs, pairs)
+
+
+def map_tensors(gmap, device=None, dtype=torch.float32) -> dict:
+    """The render inputs of a GaussianMap as torch tensors (opacity through the sigmoid,
+    colour from the degree-0 SH coefficients)."""
+    device = default_device() if device is None else torch.device(device)
+    if len(gmap) and not (np.isfinite(gmap.means).all() and np.isfinite(gmap.log_scales).all()
+                          and np.isfinite(gmap.quats).all()):
+        raise ValueError('map has non-finite means, scales or quaternions')
+
+    def t(a):
+        return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
+    return {'means': t(gmap.means), 'quats': t(gmap.quats), 'log_scales': t(gmap.log_scales),
+            'opacity': t(gmap.opacity), 'colors': t(gmap.rgb)}
+
+
+def render_map(gmap, camera: PinholeCamera, cam_to_world, device=None, dtype=torch.float32,
+               **kw) -> RenderResult:
+    """Render a :class:`~semsafe_ros.map.GaussianMap` (no gradient needed: wrap in your own
+    graph via :func:`map_tensors` + :func:`render` when you need one)."""
+    ts = map_tensors(gmap, device, dtype)
+    with torch.no_grad():
+        return render(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
+                      camera, cam_to_world, **kw)
+
+
+def pixel_contributions(gmap, camera: PinholeCamera, cam_to_world, device=None, **kw):
+    """(gaussian, pixel, weight) of every composited pair, as numpy arrays: the depth-tested
+    assignment of pixels to Gaussians (a label pixel's class goes to these Gaussians in
+    proportion to weight)."""
+    r = render_map(gmap, camera, cam_to_world, device=device, return_pairs=True, **kw)
+    p = r.pairs
+    return p.gaussian.cpu().numpy(), p.pixel.cpu().numpy(), p.weight.double().cpu().numpy()
+
