@@ -1,0 +1,186 @@
+"""Fisher information of the Gaussian means for an RGB-D view, and visibility (DESIGN.md §4).
+
+With independent Gaussian pixel noise the observed Fisher information of the
+means is ``H = J^T Sigma_noise^-1 J`` (FisherRF's model, here with depth), J the
+Jacobian of the rendered depth and colour w.r.t. the means. It needs no image,
+only the map and the pose. We keep the per-Gaussian 3x3 diagonal blocks
+
+    H_i = sum_p  g_D(p,i) g_D(p,i)^T / sigma_z(D_p)^2  +  sum_p sum_c g_c(p,i) g_c(p,i)^T / sigma_c^2
+
+with ``g(p,i) = d out_p / d mu_i`` evaluated analytically on the renderer's own
+(pixel, Gaussian) pairs (:mod:`semsafe_ros.render.splat`): the derivative of the
+front-to-back composite w.r.t. alpha_i (through the suffix sums behind i), of
+alpha_i w.r.t. the camera-frame mean (through the projected centre and the EWA
+Jacobian inside the 2D conic), and the direct dependence of the depth on z_i.
+The blocks equal the diagonal blocks of the exact ``J^T J`` (test_render_information
+checks it against torch.autograd.functional.jacobian); docs/render.md measures what
+the off-diagonal blocks that are dropped are worth.
+
+Depth pixels count only where the render is opaque enough (``SensorNoise.depth_alpha_min``):
+an RGB-D sensor returns no depth through empty space, and the normalised depth of a
+faint pixel is ill-conditioned.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .camera import PinholeCamera
+from .splat import (DEFAULT_MAX_PAIRS, Projected, band_pairs, map_tensors, project,
+                    render, row_bands, segment_cumsum, segment_sum)
+
+
+@dataclass
+class SensorNoise:
+    """Pixel noise of the RGB-D sensor: sigma_z(z) = depth_sigma0 + depth_sigma_quad z^2 [m]
+    (structured-light / ToF-like growth with range), colour sigma in [0, 1] units."""
+    depth_sigma0: float = 0.005
+    depth_sigma_quad: float = 0.0025
+    color_sigma: float = 0.05
+    depth_alpha_min: float = 0.5   # depth pixels need at least this silhouette
+    use_depth: bool = True
+    use_color: bool = True
+
+    def __post_init__(self):
+        if not (self.depth_sigma0 > 0 and self.depth_sigma_quad >= 0 and self.color_sigma > 0):
+            raise ValueError(f'invalid SensorNoise {self}: need depth_sigma0 > 0, '
+                             'depth_sigma_quad >= 0, color_sigma > 0')
+        if not 0.0 <= self.depth_alpha_min <= 1.0:
+            raise ValueError(f'SensorNoise.depth_alpha_min must be in [0, 1], got {self.depth_alpha_min}')
+
+    def depth_sigma(self, z):
+        return self.depth_sigma0 + self.depth_sigma_quad * z * z
+
+
+def _tensors(gmap_or_tensors, device, dtype):
+    if isinstance(gmap_or_tensors, dict):
+        ts = gmap_or_tensors
+        return {k: ts[k] for k in ('means', 'quats', 'log_scales', 'opacity', 'colors')}, None
+    n = len(gmap_or_tensors)
+    return map_tensors(gmap_or_tensors, device, dtype), n
+
+
+def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg):
+    """Per-pair 3x3 information contributions (P, 3, 3) of one band, camera-frame gradients
+    rotated into the world frame."""
+    fx, fy = camera.fx, camera.fy
+    S = bp.seg_pix.shape[0]
+    first = torch.ones_like(bp.pix, dtype=torch.bool)
+    first[1:] = bp.seg[1:] != bp.seg[:-1]
+    k, seg, a, T, w = bp.k, bp.seg, bp.alpha, bp.T, bp.w
+    c = proj.colors[k]
+    pc = proj.pc[k]
+    z = pc[:, 2]
+    inv1ma = 1.0 / (1.0 - a)
+
+    # composite sums per pixel and the suffix behind each pair (exclusive of it)
+    A = segment_sum(w, seg, S)
+    Cw = segment_sum(w[:, None] * c, seg, S)
+    Uz = segment_sum(w * z, seg, S)
+    S1 = A[seg] - segment_cumsum(w, seg, first)
+    Sc = Cw[seg] - segment_cumsum(w[:, None] * c, seg, first)
+    Sz = Uz[seg] - segment_cumsum(w * z, seg, first)
+
+    # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p), Q = (J Sigma_c J^T + b I)^-1
+    cn = proj.conic[k]
+    dx, dy = bp.d[:, 0], bp.d[:, 1]
+    v0 = cn[:, 0] * dx + cn[:, 1] * dy                   # v = Q d
+    v1 = cn[:, 1] * dx + cn[:, 2] * dy
+    x, y = pc[:, 0], pc[:, 1]
+    iz = 1.0 / z
+    zero = torch.zeros_like(z)
+    J = torch.stack([fx * iz, zero, -fx * x * iz * iz, zero, fy * iz, -fy * y * iz * iz],
+                    dim=1).view(-1, 2, 3)
+    v = torch.stack([v0, v1], dim=1)
+    g = (proj.cov_cam[k] @ (J.transpose(1, 2) @ v[:, :, None])).squeeze(2)  # Sigma_c J^T v
+    Jtv = (J.transpose(1, 2) @ v[:, :, None]).squeeze(2)                     # dm2d/dp ^T v
+    iz2, iz3 = iz * iz, iz * iz * iz
+    vdJg = torch.stack([
+        -v0 * fx * iz2 * g[:, 2],
+        -v1 * fy * iz2 * g[:, 2],
+        v0 * (-fx * iz2 * g[:, 0] + 2 * fx * x * iz3 * g[:, 2])
+        + v1 * (-fy * iz2 * g[:, 1] + 2 * fy * y * iz3 * g[:, 2])], dim=1)
+    dq = -2.0 * Jtv - 2.0 * vdJg
+    dalpha = (-0.5 * a * bp.unclamped.to(a.dtype))[:, None] * dq        # (P, 3)
+
+    Rt = proj.R.T
+    H = torch.zeros(k.shape[0], 3, 3, dtype=a.dtype, device=a.device)
+    if noise.use_color:
+        dC_da = T[:, None] * (c - bg) - (Sc - bg * S1[:, None]) * inv1ma[:, None]  # (P, 3)
+        gC = dC_da[:, :, None] * dalpha[:, None, :]                              # (P, 3ch, 3)
+        gC = gC @ Rt                                                              # world frame
+        H = H + gC.transpose(1, 2) @ gC / noise.color_sigma ** 2
+    if noise.use_depth:
+        dA_da = T - S1 * inv1ma
+        dU_da = T * z - Sz * inv1ma
+        Apix = A[seg]
+        ok = Apix >= max(noise.depth_alpha_min, 1e-10)
+        Asafe = torch.where(ok, Apix, torch.ones_like(Apix))
+        D = Uz[seg] / Asafe
+        dD_da = (dU_da - D * dA_da) / Asafe
+        gD = dD_da[:, None] * dalpha
+        gD = gD + torch.stack([zero, zero, w / Asafe], dim=1)                    # direct z_i term
+        gD = (gD @ Rt) * ok.to(a.dtype)[:, None]
+        sig = noise.depth_sigma(D)
+        H = H + (gD[:, :, None] * gD[:, None, :]) / (sig * sig)[:, None, None]
+    return H
+
+
+def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
+                         noise: SensorNoise = SensorNoise(), ids=None, differentiable=False,
+                         device=None, dtype=torch.float32, near=0.05, far=50.0, background=None,
+                         max_pairs=DEFAULT_MAX_PAIRS, **kw):
+    """Per-Gaussian Fisher blocks of the means for one RGB-D view, (N, 3, 3).
+
+    ``gmap_or_tensors``: a GaussianMap, or a dict of render tensors (``map_tensors``).
+    ``ids``: optional index array; then only those rows are returned (M, 3, 3), in that order.
+    Returns numpy float64 by default; with ``differentiable=True`` a torch tensor carrying a
+    gradient w.r.t. ``cam_to_world`` (pass a torch pose with requires_grad) and the map tensors.
+    """
+    ts, n = _tensors(gmap_or_tensors, device, dtype)
+    n = ts['means'].shape[0] if n is None else n
+    dt, dev = ts['means'].dtype, ts['means'].device
+    bg = (torch.zeros(3, dtype=dt, device=dev) if background is None
+          else torch.as_tensor(background, dtype=dt, device=dev).reshape(3))
+    ctx = torch.enable_grad() if differentiable else torch.no_grad()
+    with ctx:
+        proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
+                       camera, cam_to_world, near, far, **kw)
+        Hk = torch.zeros(proj.ids.shape[0], 3, 3, dtype=dt, device=dev)
+        for r0, r1 in row_bands(proj, max_pairs):
+            bp = band_pairs(proj, r0, r1)
+            if bp is None:
+                continue
+            Hk = Hk.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg))
+        H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
+        H = 0.5 * (H + H.transpose(1, 2))
+        if ids is not None:
+            H = H[torch.as_tensor(np.asarray(ids), dtype=torch.long, device=dev)]
+    if differentiable:
+        return H
+    return H.double().cpu().numpy()
+
+
+def information_utility(H_view, H_prior) -> torch.Tensor:
+    """I = tr(H H_prior^-1) for block-diagonal H and prior (sum of per-Gaussian traces).
+    With a block-diagonal prior only the diagonal blocks of the view's J^T J enter I, so
+    the block model gives I exactly."""
+    H_view = torch.as_tensor(H_view)
+    H_prior = torch.as_tensor(H_prior, dtype=H_view.dtype, device=H_view.device)
+    X = torch.linalg.solve(H_prior, H_view)
+    return X.diagonal(dim1=-2, dim2=-1).sum()
+
+
+def visibility(gmap_or_tensors, camera: PinholeCamera, cam_to_world, device=None,
+               dtype=torch.float32, **kw) -> np.ndarray:
+    """Per-Gaussian depth-tested visibility weight, (N,) numpy: sum over pixels of T_i alpha_i
+    (0 = not seen; a fully visible opaque Gaussian covering k pixels scores about k)."""
+    ts, n = _tensors(gmap_or_tensors, device, dtype)
+    n = ts['means'].shape[0] if n is None else n
+    with torch.no_grad():
+        r = render(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
+                   camera, cam_to_world, **kw)
+    return r.visibility(n).double().cpu().numpy()
+
