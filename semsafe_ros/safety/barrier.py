@@ -1,0 +1,332 @@
+"""The composite soft-min safety barrier h_s (paper eq. 5-9, DESIGN.md section 3).
+
+``h_s(p) = -(1/beta) log sum_i exp(-beta rho_i(p))`` over the Gaussians that
+pass the opacity filter, evaluated in the shifted (log-sum-exp) form, with its
+gradient ``sum_i w_i grad rho_i`` and Hessian
+``sum_i w_i hess rho_i - beta (sum_i w_i g_i g_i^T - grad h grad h^T)``.
+
+Two evaluation modes:
+
+* certified-culled (default): a :class:`~semsafe_ros.safety.index.CellIndex`
+  picks the Gaussians whose soft-min mass is not provably negligible; the
+  skipped mass is bounded, giving ``bound_low <= exact h_s <= bound_high``
+  with ``bound_high - bound_low <= tolerance``. Controllers use ``bound_low``.
+* exact: every Gaussian's clearance enters the sum (``bound_low == bound_high``).
+
+In both modes, derivative terms of Gaussians whose soft-min weight is below
+``DERIV_WEIGHT_FLOOR`` (1e-30) of the largest are dropped: their contribution
+is far below double precision.
+
+The beta rule (docs/safety.md): unless ``beta`` is given,
+``beta = log(M) / margin`` with M the number of Gaussians that pass the
+opacity filter, so that ``min rho - margin <= h_s <= min rho`` holds on any
+map (paper eq. 9). It is recomputed when the map grows.
+
+An empty map (or one where every Gaussian is filtered out) has no obstacle:
+``h_s = min_rho = bound_low = bound_high = +inf``, zero gradient and Hessian.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty
+
+from .avar import SYM6, c_epsilon, clearance_terms, sym6
+from .index import CellIndex, smax_bound
+
+DERIV_WEIGHT_FLOOR = 1e-30
+_I6 = np.array([a for a, _ in SYM6])
+_J6 = np.array([b for _, b in SYM6])
+
+
+@dataclass
+class BarrierParams:
+    epsilon: float = 0.1          # AV@R level; c = 1 - epsilon = 0.90
+    beta: float | None = None     # None: beta = log(M) / margin (the documented rule)
+    robot_radius: float = 0.05    # r_rob, scene units
+    opacity_min: float = 0.1      # Gaussians below this opacity are not obstacles
+    tolerance: float = 1e-4       # certified interval width (scene units)
+    uncertainty: PositionUncertainty = field(default_factory=PositionUncertainty)
+    margin: float = 0.02          # tolerated soft-min conservatism log(M)/beta (scene units)
+    cell_size: float | None = None  # index cell edge; None: chosen from the map
+
+    def __post_init__(self):
+        c_epsilon(self.epsilon)  # validates epsilon
+        if self.beta is not None and not (self.beta > 0 and math.isfinite(self.beta)):
+            raise ValueError(f'beta must be a positive finite number, got {self.beta}')
+        if not (self.robot_radius >= 0 and math.isfinite(self.robot_radius)):
+            raise ValueError(f'robot_radius must be >= 0, got {self.robot_radius}')
+        if not (self.tolerance > 0 and math.isfinite(self.tolerance)):
+            raise ValueError(f'tolerance must be > 0, got {self.tolerance}')
+        if not self.margin > 0:
+            raise ValueError(f'margin must be > 0, got {self.margin}')
+        if self.cell_size is not None and not self.cell_size > 0:
+            raise ValueError(f'cell_size must be > 0, got {self.cell_size}')
+
+    def beta_for(self, n_gaussians: int) -> float:
+        """The beta rule: the given beta, else log(max(M, 2)) / margin."""
+        if self.beta is not None:
+            return float(self.beta)
+        return math.log(max(int(n_gaussians), 2)) / self.margin
+
+
+@dataclass
+class BarrierValue:
+    h_s: float            # best estimate (exact when exact=True)
+    grad: np.ndarray      # (3,) d h_s / d p
+    hessian: np.ndarray   # (3,3)
+    min_rho: float        # certified min_i rho_i
+    bound_low: float      # certified: bound_low <= exact h_s <= bound_high
+    bound_high: float
+    evaluated: int        # Gaussians evaluated
+    total: int            # Gaussians in the (opacity-filtered) map
+    position: np.ndarray  # (3,) where it was evaluated
+    beta: float
+
+    def to_dict(self) -> dict:
+        return {'h_s': float(self.h_s), 'grad': [float(x) for x in self.grad],
+                'hessian': [[float(x) for x in row] for row in self.hessian],
+                'min_rho': float(self.min_rho), 'bound_low': float(self.bound_low),
+                'bound_high': float(self.bound_high), 'evaluated': int(self.evaluated),
+                'total': int(self.total), 'position': [float(x) for x in self.position],
+                'beta': float(self.beta)}
+
+
+def _as_points(P) -> np.ndarray:
+    P = np.asarray(P, dtype=np.float64)
+    if P.ndim == 1:
+        P = P.reshape(1, -1)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise ValueError(f'query positions must be (3,) or (K, 3), got shape {P.shape}')
+    if not np.isfinite(P).all():
+        raise ValueError('query position contains NaN or inf')
+    return P
+
+
+def gaussian_rows(gmap: GaussianMap, rows: np.ndarray, params: BarrierParams):
+    """Per-Gaussian quantities the barrier needs for the given map rows:
+    (means, total covariance in SYM6 order, kappa, smax bound)."""
+    sub = gmap.subset(rows) if len(rows) != len(gmap) else gmap
+    cov = sub.geometric_covariance() + sub.position_covariance(params.uncertainty)
+    s6 = sym6(cov)
+    kappa = sub.kappa_or_ones()
+    if len(kappa) and not (kappa > 0).all():
+        raise ValueError('GaussianMap.kappa must be > 0 (smaller = more hazardous)')
+    tr_pos = np.trace(sub.position_covariance(params.uncertainty), axis1=1, axis2=2)
+    smax = smax_bound(sub.scales.max(axis=1) if len(sub) else np.zeros(0), tr_pos)
+    return sub.means, s6, np.asarray(kappa, dtype=np.float64), smax
+
+
+class SafetyBarrier:
+    """h_s over a Gaussian map with a certified-culling index (see module doc)."""
+
+    def __init__(self, gmap: GaussianMap, params: BarrierParams = BarrierParams()):
+        self.params = params
+        self.c_eps = c_epsilon(params.epsilon)
+        self._build(gmap)
+
+    # ---- map handling ------------------------------------------------------
+    def _build(self, gmap: GaussianMap) -> None:
+        gmap.validate()
+        rows = np.nonzero(gmap.opacity_mask(self.params.opacity_min))[0]
+        means, s6, kappa, smax = gaussian_rows(gmap, rows, self.params)
+        self.index = CellIndex(means, s6, kappa, smax, rows, self.c_eps,
+                               self.params.robot_radius, self.params.cell_size, len(gmap))
+        self._n_map = len(gmap)
+
+    def rebuild(self, gmap: GaussianMap) -> None:
+        """Full rebuild (tightens bounds loosened by incremental updates)."""
+        self._build(gmap)
+
+    def update(self, gmap: GaussianMap, changed: np.ndarray | None = None) -> None:
+        """Bring the index up to date with ``gmap`` without a full rebuild.
+
+        Rows at or beyond the previously seen map length are new (a growing map
+        appends). ``changed`` (indices or a boolean mask over the map) names
+        existing rows whose mean, covariance, information, opacity or kappa
+        changed; ``None`` means no existing row changed. A map that shrank is
+        rebuilt.
+        """
+        n_old, n = self._n_map, len(gmap)
+        if n < n_old:
+            self._build(gmap)
+            return
+        opaque = gmap.opacity_mask(self.params.opacity_min)
+        if changed is not None:
+            changed = np.asarray(changed)
+            if changed.dtype == bool:
+                changed = np.nonzero(changed)[0]
+            changed = changed.astype(np.int64)
+            if len(changed) and (changed.min() < 0 or changed.max() >= n):
+                raise ValueError('update: changed indices out of range of the map')
+            changed = np.unique(changed[changed < n_old])
+        else:
+            changed = np.zeros(0, np.int64)
+        fresh = np.arange(n_old, n)
+        idx = self.index
+        if len(idx.slot_of) < n:
+            idx.slot_of = np.concatenate([idx.slot_of, np.full(n - len(idx.slot_of), -1,
+                                                               np.int64)])
+        if len(changed):
+            slots = idx.slot_of[changed]
+            have = slots >= 0
+            if have.any():
+                ch = changed[have]
+                means, s6, kappa, smax = gaussian_rows(gmap, ch, self.params)
+                if not np.isfinite(means).all() or not np.isfinite(s6).all():
+                    raise ValueError('update: changed Gaussians have non-finite values')
+                idx.modify(slots[have], means, s6, kappa, smax, opaque[ch])
+            # previously filtered rows that now count are indexed like new ones
+            fresh = np.concatenate([changed[~have & opaque[changed]], fresh])
+        fresh = fresh[opaque[fresh]]
+        if len(fresh):
+            means, s6, kappa, smax = gaussian_rows(gmap, fresh, self.params)
+            if not (np.isfinite(means).all() and np.isfinite(s6).all()):
+                raise ValueError('update: new Gaussians have non-finite values')
+            idx.append(means, s6, kappa, smax, fresh, n)
+        self._n_map = n
+
+    @property
+    def total(self) -> int:
+        return int(self.index.n_alive)
+
+    @property
+    def beta(self) -> float:
+        return self.params.beta_for(self.total)
+
+    # ---- evaluation ----------------------------------------------------------
+    def evaluate(self, p, exact: bool = False) -> BarrierValue:
+        P = _as_points(p)
+        if P.shape[0] != 1:
+            raise ValueError(f'evaluate takes one position, got {P.shape[0]}; use evaluate_batch')
+        out = self.evaluate_batch(P, exact)
+        return BarrierValue(h_s=float(out['h_s'][0]), grad=out['grad'][0],
+                            hessian=out['hessian'][0], min_rho=float(out['min_rho'][0]),
+                            bound_low=float(out['bound_low'][0]),
+                            bound_high=float(out['bound_high'][0]),
+                            evaluated=int(out['evaluated'][0]), total=self.total,
+                            position=P[0].copy(), beta=self.beta)
+
+    def evaluate_batch(self, P, exact: bool = False, chunk: int | None = None) -> dict:
+        """h_s, grad (K,3), hessian (K,3,3), min_rho, bound_low, bound_high, evaluated per row of P."""
+        P = _as_points(P)
+        K = P.shape[0]
+        beta = self.beta
+        if self.total == 0:
+            inf = np.full(K, np.inf)
+            return {'h_s': inf, 'grad': np.zeros((K, 3)), 'hessian': np.zeros((K, 3, 3)),
+                    'min_rho': inf.copy(), 'bound_low': inf.copy(), 'bound_high': inf.copy(),
+                    'evaluated': np.zeros(K, np.int64), 'total': self.total, 'beta': beta}
+        idx = self.index
+        if chunk is None:  # keep the (K, cells) or (K, N) temporaries to a few tens of MB
+            per = idx.store.n if exact else idx.n_cells
+            chunk = max(1, int(2_000_000 // max(per, 1)))
+        parts = []
+        for k0 in range(0, K, chunk):
+            Pk = P[k0:k0 + chunk]
+            if exact:
+                n = idx.store.n
+                q = np.repeat(np.arange(len(Pk)), n)
+                rows = np.tile(np.arange(n), len(Pk))
+                log_skipped = np.full(len(Pk), -np.inf)
+            else:
+                q, rows, log_skipped = idx.select(Pk, beta, self.params.tolerance)
+            parts.append(self._softmin(Pk, q, rows, log_skipped, beta))
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        out['total'] = self.total
+        out['beta'] = beta
+        return out
+
+    def _softmin(self, P, q, rows, log_skipped, beta) -> dict:
+        """Shifted log-sum-exp over the (query, row) pairs, sorted by query."""
+        K = len(P)
+        idx = self.index
+        st = idx.store
+        r = P[q] - st.means[rows]
+        s6 = st.s6[rows]
+        kap = st.kappa[rows]
+        rho = clearance_terms(r, s6, kap, self.c_eps, self.params.robot_radius, order=0)
+        if idx.n_alive < st.n:
+            rho = rho - st.logw[rows]            # rows that no longer count: rho = +inf
+        z = -beta * rho
+        if K == 1:
+            starts = np.zeros(1, np.int64)
+            zmax = np.array([z.max()])
+            e = np.exp(z - zmax[0])
+            S = np.array([e.sum()])
+            min_rho = np.array([rho.min()])
+        else:
+            starts = np.searchsorted(q, np.arange(K))
+            zmax = np.maximum.reduceat(z, starts)
+            e = np.exp(z - zmax[q])
+            S = np.add.reduceat(e, starts)
+            min_rho = np.minimum.reduceat(rho, starts)
+        evaluated = np.diff(np.append(starts, len(q)))
+        with np.errstate(divide='ignore'):
+            log_s = zmax + np.log(S)
+        h = -log_s / beta
+        low = -np.logaddexp(log_s, log_skipped) / beta
+        # Derivatives only where the weight is representable.
+        keep = np.nonzero(e > DERIV_WEIGHT_FLOOR)[0]
+        qk = q[keep]
+        _, g, H6 = clearance_terms(r[keep], s6[keep], kap[keep], self.c_eps,
+                                   self.params.robot_radius, order=2)
+        w = e[keep] / S[qk]
+        gg6 = g[:, _I6] * g[:, _J6]
+        wg = w[:, None] * g
+        wH = w[:, None] * (H6 - beta * gg6)
+        if K == 1:
+            grad = wg.sum(axis=0)[None]
+            hs6 = wH.sum(axis=0)[None]
+        else:
+            grad = np.zeros((K, 3))
+            hs6 = np.zeros((K, 6))
+            np.add.at(grad, qk, wg)
+            np.add.at(hs6, qk, wH)
+        hs6 += beta * grad[:, _I6] * grad[:, _J6]
+        hess = np.empty((K, 3, 3))
+        hess[:, _I6, _J6] = hs6
+        hess[:, _J6, _I6] = hs6
+        return {'h_s': h, 'grad': grad, 'hessian': hess, 'min_rho': min_rho,
+                'bound_low': np.minimum(low, h), 'bound_high': h.copy(),
+                'evaluated': evaluated.astype(np.int64)}
+
+    # ---- other queries ---------------------------------------------------------
+    def attention(self, p, top_k: int | None = None):
+        """Soft-min weights (paper eq. 10) for visualisation: (map indices, weights),
+        largest first. Culled Gaussians are omitted (their weight is certified tiny)."""
+        P = _as_points(p)[:1]
+        if self.total == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        beta = self.beta
+        q, rows, _ = self.index.select(P, beta, self.params.tolerance)
+        st = self.index.store
+        rho = clearance_terms(P[q] - st.means[rows], st.s6[rows], st.kappa[rows], self.c_eps,
+                              self.params.robot_radius, order=0) - st.logw[rows]
+        z = -beta * rho
+        e = np.exp(z - z.max())
+        w = e / e.sum()
+        order = np.argsort(-w, kind='stable')
+        if top_k is not None:
+            order = order[:int(top_k)]
+        return st.src[rows[order]].copy(), w[order]
+
+    def min_rho(self, P) -> np.ndarray:
+        """Certified min_i rho_i at each row of P (+inf for an empty map)."""
+        P = _as_points(P)
+        K = len(P)
+        if self.total == 0:
+            return np.full(K, np.inf)
+        out = np.full(K, np.inf)
+        chunk = max(1, int(2_000_000 // max(self.index.n_cells, 1)))
+        st = self.index.store
+        for k0 in range(0, K, chunk):
+            Pk = P[k0:k0 + chunk]
+            q, rows = self.index.select_min(Pk)
+            rho = clearance_terms(Pk[q] - st.means[rows], st.s6[rows], st.kappa[rows],
+                                  self.c_eps, self.params.robot_radius, order=0) - st.logw[rows]
+            np.minimum.at(out, q + k0, rho)
+        return out
