@@ -180,7 +180,10 @@ class CbfQpController:
             return self._fallback(x, grad, SOLVER_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
                                   iters=iters, a_s=a_s, b_s=b_s)
         z = np.array(res.x)
-        u, delta = np.clip(z[:m], lo, hi), max(float(z[m]), 0.0)
+        u = np.clip(z[:m], lo, hi)
+        # Given u the optimal slack is exact; an interior-point delta at an active bound
+        # with zero multiplier only converges like sqrt(mu).
+        delta = max(float(b_p - a_p @ u), 0.0) if perception is not None else 0.0
         margin = float(a_s @ u - b_s)
         scale = 1.0 + abs(b_s) + float(np.abs(a_s).sum())
         if not (_finite(u) and margin >= -tol * scale and np.all(np.abs(z[:m] - u) <= 1e-5 * (1 + np.abs(u)))):
