@@ -1,0 +1,116 @@
+"""Exact h_s, gradient and Hessian in torch (CPU, or CUDA when present).
+
+Same model and formulas as :mod:`semsafe_ros.safety.barrier` (exact mode):
+every Gaussian that passes the opacity filter enters the shifted log-sum-exp.
+:func:`softmin_barrier` is the plain differentiable expression (used to check
+the analytic derivatives with autograd); :class:`TorchBarrier` evaluates the
+analytic gradient and Hessian without autograd, which is much faster.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .avar import M_FLOOR, S2_FLOOR, SYM6
+
+_I6 = [a for a, _ in SYM6]
+_J6 = [b for _, b in SYM6]
+
+
+def default_device() -> str:
+    return 'cuda' if torch.cuda.is_available() else 'cpu'
+
+
+def clearance_torch(p: torch.Tensor, means, s6, kappa, c_eps: float, robot_radius: float):
+    """rho_i(p) for one position p (3,), differentiable in p (autograd reference)."""
+    r = p[None, :] - means
+    t = (r * r).sum(dim=1).clamp_min(M_FLOOR * M_FLOOR)
+    S00, S11, S22, S01, S02, S12 = s6.unbind(dim=1)
+    r0, r1, r2 = r.unbind(dim=1)
+    q = (S00 * r0 * r0 + S11 * r1 * r1 + S22 * r2 * r2
+         + 2.0 * (S01 * r0 * r1 + S02 * r0 * r2 + S12 * r1 * r2))
+    s = torch.sqrt((q / t).clamp_min(S2_FLOOR))
+    return kappa * (torch.sqrt(t) - c_eps * s - robot_radius)
+
+
+def softmin_barrier(p, means, s6, kappa, c_eps, robot_radius, beta):
+    """h_s(p) = -(1/beta) logsumexp(-beta rho); differentiable in p."""
+    rho = clearance_torch(p, means, s6, kappa, c_eps, robot_radius)
+    return -torch.logsumexp(-beta * rho, dim=0) / beta
+
+
+class TorchBarrier:
+    """Exact barrier over the live rows of a SafetyBarrier's index, on a torch device."""
+
+    def __init__(self, barrier, device: str | None = None, dtype=torch.float64):
+        self.device = torch.device(device or default_device())
+        self.dtype = dtype
+        self.c_eps = barrier.c_eps
+        self.robot_radius = barrier.params.robot_radius
+        self.beta = barrier.beta
+        st = barrier.index.store
+        alive = np.isfinite(st.logw)
+        to = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype,  # noqa: E731
+                                       device=self.device)
+        self.means = to(st.means[alive])
+        self.s6 = to(st.s6[alive])
+        self.kappa = to(st.kappa[alive])
+        self.total = int(alive.sum())
+
+    def synchronize(self):
+        if self.device.type == 'cuda':
+            torch.cuda.synchronize(self.device)
+
+    @torch.no_grad()
+    def evaluate(self, p) -> dict:
+        """h_s, grad (3,), hessian (3,3), min_rho at one position (numpy outputs)."""
+        p = np.asarray(p, dtype=np.float64).reshape(3)
+        if not np.isfinite(p).all():
+            raise ValueError('query position contains NaN or inf')
+        if self.total == 0:
+            return {'h_s': np.inf, 'grad': np.zeros(3), 'hessian': np.zeros((3, 3)),
+                    'min_rho': np.inf}
+        beta, c = self.beta, self.c_eps
+        pt = torch.as_tensor(p, dtype=self.dtype, device=self.device)
+        r = pt[None, :] - self.means
+        t = (r * r).sum(dim=1)
+        close = t < M_FLOOR * M_FLOOR
+        if bool(close.any()):
+            r = torch.where(close[:, None], torch.tensor([M_FLOOR, 0.0, 0.0], dtype=self.dtype,
+                                                         device=self.device), r)
+            t = torch.where(close, torch.full_like(t, M_FLOOR * M_FLOOR), t)
+        S = self.s6
+        u = torch.stack([S[:, 0] * r[:, 0] + S[:, 3] * r[:, 1] + S[:, 4] * r[:, 2],
+                         S[:, 3] * r[:, 0] + S[:, 1] * r[:, 1] + S[:, 5] * r[:, 2],
+                         S[:, 4] * r[:, 0] + S[:, 5] * r[:, 1] + S[:, 2] * r[:, 2]], dim=1)
+        f = (r * u).sum(dim=1) / t
+        flat = f < S2_FLOOR
+        s = torch.sqrt(f.clamp_min(S2_FLOOR))
+        m = torch.sqrt(t)
+        rho = self.kappa * (m - c * s - self.robot_radius)
+        z = -beta * rho
+        zmax = z.max()
+        e = torch.exp(z - zmax)
+        Ssum = e.sum()
+        h = -(zmax + torch.log(Ssum)) / beta
+        keep = e > 1e-30
+        r, u, f, s, m, t, kap, Sk = r[keep], u[keep], f[keep], s[keep], m[keep], t[keep], \
+            self.kappa[keep], S[keep]
+        w = e[keep] / Ssum
+        inv_ts = torch.where(flat[keep], torch.zeros_like(s), 1.0 / (t * s))
+        a = u - f[:, None] * r
+        g = kap[:, None] * (r / m[:, None] - (c * inv_ts)[:, None] * a)
+        ri, rj, ai, aj = r[:, _I6], r[:, _J6], a[:, _I6], a[:, _J6]
+        eye6 = torch.tensor([1., 1., 1., 0., 0., 0.], dtype=self.dtype, device=self.device)
+        hm = eye6 / m[:, None] - ri * rj / (m * m * m)[:, None]
+        hs = (Sk - f[:, None] * eye6 - (2.0 / t)[:, None] * (ri * aj + ai * rj)) * inv_ts[:, None] \
+            - ai * aj * (inv_ts / (t * s * s))[:, None]
+        H6 = kap[:, None] * (hm - c * hs)
+        grad = (w[:, None] * g).sum(dim=0)
+        gg6 = g[:, _I6] * g[:, _J6]
+        hs6 = (w[:, None] * (H6 - beta * gg6)).sum(dim=0) + beta * grad[_I6] * grad[_J6]
+        hess = torch.empty((3, 3), dtype=self.dtype, device=self.device)
+        hess[_I6, _J6] = hs6
+        hess[_J6, _I6] = hs6
+        return {'h_s': float(h), 'grad': grad.cpu().numpy().astype(np.float64),
+                'hessian': hess.cpu().numpy().astype(np.float64), 'min_rho': float(rho.min())}
