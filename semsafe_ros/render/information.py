@@ -157,7 +157,10 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
         H = 0.5 * (H + H.transpose(1, 2))
         if ids is not None:
-            H = H[torch.as_tensor(np.asarray(ids), dtype=torch.long, device=dev)]
+            idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())
+            if idx.size and (idx.min() < -n or idx.max() >= n):
+                raise ValueError(f'position_information: ids out of range for {n} Gaussians')
+            H = H[torch.as_tensor(idx, device=dev)]
     if differentiable:
         return H
     return H.double().cpu().numpy()

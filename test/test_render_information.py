@@ -1,0 +1,173 @@
+"""Fisher information blocks against the exact J^T J, pose gradient, visibility."""
+import numpy as np
+import pytest
+import torch
+
+from semsafe_ros.render import PinholeCamera, look_at, render, render_map
+from semsafe_ros.render.information import (SensorNoise, information_utility,
+                                            position_information, visibility)
+from semsafe_ros.render.synthetic import plane_map, room_map
+
+F64 = torch.float64
+
+
+def tiny_scene(n=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=F64) * 0.15 + torch.tensor([0, 0, 2.0], dtype=F64)
+    quats = torch.randn(n, 4, generator=g, dtype=F64)
+    ls = torch.log(torch.rand(n, 3, generator=g, dtype=F64) * 0.15 + 0.05)
+    op = torch.rand(n, generator=g, dtype=F64) * 0.6 + 0.35
+    col = torch.rand(n, 3, generator=g, dtype=F64)
+    return dict(means=means, quats=quats, log_scales=ls, opacity=op, colors=col)
+
+
+def exact_fisher(ts, cam, T, noise, bg):
+    """Full 3N x 3N J^T Sigma^-1 J from torch.autograd.functional.jacobian of the render."""
+    n = ts['means'].shape[0]
+    rest = (ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
+    r = render(ts['means'], *rest, cam, T, background=bg)
+    H = torch.zeros(3 * n, 3 * n, dtype=F64)
+    if noise.use_depth:
+        Jd = torch.autograd.functional.jacobian(
+            lambda m: render(m, *rest, cam, T, background=bg).depth, ts['means']).reshape(-1, 3 * n)
+        wd = (r.alpha >= noise.depth_alpha_min).reshape(-1, 1) / noise.depth_sigma(r.depth).reshape(-1, 1)
+        H += (Jd * wd).T @ (Jd * wd)
+    if noise.use_color:
+        Jc = torch.autograd.functional.jacobian(
+            lambda m: render(m, *rest, cam, T, background=bg).color, ts['means']).reshape(-1, 3 * n)
+        H += Jc.T @ Jc / noise.color_sigma ** 2
+    return H
+
+
+def diag_blocks(H):
+    n = H.shape[0] // 3
+    return torch.stack([H[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(n)])
+
+
+@pytest.mark.parametrize('noise', [SensorNoise(), SensorNoise(use_color=False),
+                                   SensorNoise(use_depth=False, color_sigma=0.1),
+                                   SensorNoise(depth_alpha_min=0.0, depth_sigma_quad=0.0)],
+                         ids=['rgbd', 'depth', 'color', 'depth-all-pixels'])
+@pytest.mark.parametrize('seed', [0, 1])
+def test_blocks_equal_exact_jacobian_diagonal(noise, seed):
+    ts = tiny_scene(seed=seed)
+    cam = PinholeCamera(20.0, 20.0, 7.5, 5.5, 16, 12)
+    T = look_at([0.05, -0.1, 0.0], [0, 0, 2.0], up=[0, -1, 0])
+    bg = torch.tensor([0.2, 0.3, 0.1], dtype=F64)
+    H_exact = exact_fisher(ts, cam, T, noise, bg)
+    H = position_information(ts, cam, T, noise, background=bg)
+    ref = diag_blocks(H_exact).numpy()
+    assert np.abs(ref).max() > 1.0                      # the scene is informative
+    assert np.allclose(H, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+    # and the dropped off-diagonal blocks are not nothing (the approximation is real)
+    off = H_exact.clone()
+    for i in range(ts['means'].shape[0]):
+        off[3 * i:3 * i + 3, 3 * i:3 * i + 3] = 0
+    assert off.norm() > 0
+
+
+def test_blocks_psd_and_ids_subset():
+    room = room_map(target_gaussians=5_000)
+    cam = PinholeCamera.primesense(40, 30)
+    T = look_at([0.5, 0.5, 1.5], [4.0, 3.5, 1.0], up=[0, 0, 1])
+    H = position_information(room, cam, T, dtype=torch.float64)
+    assert H.shape == (len(room), 3, 3) and np.isfinite(H).all()
+    assert np.allclose(H, np.swapaxes(H, 1, 2))
+    ev = np.linalg.eigvalsh(H)
+    assert ev.min() > -1e-9 * ev.max()
+    vis = visibility(room, cam, T, dtype=torch.float64)
+    seen = vis > 0
+    assert (np.trace(H, axis1=1, axis2=2)[~seen] == 0).all()   # unseen Gaussians gain nothing
+    assert (np.trace(H, axis1=1, axis2=2)[seen] > 0).mean() > 0.9
+    ids = np.flatnonzero(seen)[::7][::-1]
+    assert np.allclose(position_information(room, cam, T, ids=ids, dtype=torch.float64), H[ids])
+
+
+def test_depth_information_falls_with_range():
+    # the same wall seen from 1 m and 3 m: depth noise grows as z^2, so the information
+    # along the viewing axis (z) per Gaussian drops
+    wall = plane_map([0, 0, 0], [1, 0, 0], [0, 1, 0], 1.0, 1.0, spacing=0.02)
+    cam = PinholeCamera.primesense(80, 60)
+    noise = SensorNoise(use_color=False)
+    Hz = []
+    for dist in (1.0, 3.0):
+        T = look_at([0, 0, -dist], [0, 0, 0], up=[0, -1, 0])
+        H = position_information(wall, cam, T, noise, dtype=torch.float64)
+        Hz.append(H[:, 2, 2].sum())
+    assert Hz[0] > 3 * Hz[1] > 0
+
+
+def test_occluded_gaussian_gets_no_information():
+    wall = plane_map([0, 0, 2.0], [1, 0, 0], [0, 1, 0], 3.0, 3.0, spacing=0.03, opacity=0.99)
+    hidden = plane_map([0, 0, 2.5], [1, 0, 0], [0, 1, 0], 0.2, 0.2, spacing=0.03)
+    front = plane_map([0, 0, 1.5], [1, 0, 0], [0, 1, 0], 0.2, 0.2, spacing=0.03)
+    scene = wall.concatenate(hidden).concatenate(front)
+    cam = PinholeCamera.primesense(80, 60)
+    H = position_information(scene, cam, np.eye(4), dtype=torch.float64)
+    tr = np.trace(H, axis1=1, axis2=2)
+    nw, nh = len(wall), len(hidden)
+    assert tr[nw:nw + nh].max() < 1e-6 * tr[nw + nh:].mean()
+    vis = visibility(scene, cam, np.eye(4))
+    assert vis[nw:nw + nh].max() < 1e-3 and vis[nw + nh:].min() > 0.1
+
+
+def test_pose_gradient_matches_finite_differences():
+    ts = tiny_scene(seed=2)
+    cam = PinholeCamera(20.0, 20.0, 7.5, 5.5, 16, 12)
+    T0 = torch.as_tensor(look_at([0.05, -0.1, 0.0], [0, 0, 2.0], up=[0, -1, 0]))
+    H_prior = torch.eye(3, dtype=F64).expand(6, 3, 3) * 10.0
+
+    def utility(t):
+        T = T0.clone()
+        T[:3, 3] = T0[:3, 3] + t
+        H = position_information(ts, cam, T, differentiable=True)
+        return information_utility(H, H_prior)
+    t = torch.zeros(3, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad(utility(t), t)
+    eps = 1e-6
+    fd = torch.stack([(utility(eps * e) - utility(-eps * e)) / (2 * eps)
+                      for e in torch.eye(3, dtype=F64)])
+    assert g.abs().max() > 1e-3
+    assert torch.allclose(g, fd, rtol=1e-4, atol=1e-6 * fd.abs().max())
+
+
+def test_information_utility_is_blockwise_trace():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(4, 3, 3))
+    H = torch.as_tensor(A @ np.swapaxes(A, 1, 2))
+    B = rng.normal(size=(4, 3, 3))
+    P = torch.as_tensor(B @ np.swapaxes(B, 1, 2) + 3 * np.eye(3))
+    ref = sum(np.trace(H[i].numpy() @ np.linalg.inv(P[i].numpy())) for i in range(4))
+    assert float(information_utility(H, P)) == pytest.approx(ref, rel=1e-10)
+
+
+def test_noise_validation_and_float32_agrees():
+    with pytest.raises(ValueError):
+        SensorNoise(depth_sigma0=0.0)
+    with pytest.raises(ValueError):
+        SensorNoise(depth_alpha_min=1.5)
+    room = room_map(target_gaussians=3_000)
+    cam = PinholeCamera.primesense(40, 30)
+    T = look_at([0.5, 0.5, 1.5], [4.0, 3.5, 1.0], up=[0, 0, 1])
+    H64 = position_information(room, cam, T, dtype=torch.float64)
+    H32 = position_information(room, cam, T, dtype=torch.float32)
+    tr64, tr32 = np.trace(H64, axis1=1, axis2=2), np.trace(H32, axis1=1, axis2=2)
+    assert abs(tr32.sum() - tr64.sum()) < 1e-3 * tr64.sum()
+
+
+def test_plant_information_and_visibility(plant_map):
+    lo, hi = plant_map.bounds()
+    c = 0.5 * (lo + hi)
+    T = look_at(c + [0, 0, 1.5], c, up=[0, -1, 0])
+    cam = PinholeCamera.primesense(80, 60)
+    H = position_information(plant_map, cam, T)
+    vis = visibility(plant_map, cam, T)
+    tr = np.trace(H, axis1=1, axis2=2)
+    assert np.isfinite(H).all() and (vis > 0).sum() > 1000
+    # Gaussians on the camera's side of the plant are better observed than those behind
+    z = (plant_map.means - T[:3, 3]) @ T[:3, 2]
+    near, far = z < np.percentile(z, 25), z > np.percentile(z, 75)
+    assert tr[near].mean() > 2 * tr[far].mean()
+    assert vis[near].mean() > 2 * vis[far].mean()
+    r = render_map(plant_map, cam, T)
+    assert np.isclose(vis.sum(), float(r.alpha.sum()), rtol=1e-3)
