@@ -1,0 +1,1 @@
+"""Benchmarks behind `semsafe bench <name>` (one module per benchmark, see cli/bench.py)."""
