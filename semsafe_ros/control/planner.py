@@ -1,0 +1,430 @@
+"""A* on a 2D occupancy grid projected from the Gaussian map (DESIGN.md section 5).
+
+:class:`OccupancyGrid` keeps per-cell counts so that it can be updated
+incrementally as Gaussians are added (or removed):
+
+- ``occ[c]``: Gaussians with opacity >= opacity_min whose mean lies in the
+  height band [z_min, z_max] and in cell c;
+- ``infl[c]``: occupied cells within the inflation radius (robot radius plus
+  a margin) of c; a cell is blocked when ``infl > 0``;
+- ``seen[c]``: cells within ``known_radius`` of any Gaussian (any opacity or
+  height): observed space. Unseen cells are free or blocked per
+  ``unknown_free``.
+
+Adding Gaussians stamps disks only around cells that became occupied or seen,
+so an update costs O(new cells x disk), not a re-projection of the map.
+
+:class:`AStarPlanner` plans 8-connected (octile heuristic, no corner cutting)
+from the cell of the start to the cell of the goal; a blocked start (robot
+inside the inflation) or goal is moved to the nearest free cell. The cell path
+is shortened by line-of-sight shortcuts and resampled into (x, y, yaw) poses,
+ready for ``nav_msgs/Path``. :class:`ReplanningPlanner` replans when the goal
+changes, the grid changed and the current path became blocked, or the robot
+left the path.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+SQRT2 = math.sqrt(2.0)
+
+
+@dataclass
+class GridParams:
+    resolution: float = 0.05            # cell edge [scene units]
+    z_min: float = -math.inf            # height band of obstacles (mean z)
+    z_max: float = math.inf
+    opacity_min: float = 0.1
+    robot_radius: float = 0.1           # inflation = robot_radius + inflation_margin
+    inflation_margin: float = 0.0
+    unknown_free: bool = True           # unseen cells free (True) or blocked
+    known_radius: float = 0.5           # a Gaussian marks cells within this radius as seen
+    padding: float = 1.0                # grid extent beyond the map's bounds when not given
+
+    def __post_init__(self):
+        if not (self.resolution > 0 and self.robot_radius >= 0 and self.inflation_margin >= 0
+                and self.known_radius >= 0 and self.padding >= 0 and self.z_min <= self.z_max):
+            raise ValueError(f'invalid GridParams {self}')
+
+
+def _disk(radius_cells: float) -> tuple[np.ndarray, np.ndarray]:
+    r = int(math.ceil(radius_cells))
+    di, dj = np.mgrid[-r:r + 1, -r:r + 1]
+    keep = di * di + dj * dj <= radius_cells * radius_cells + 1e-9
+    return di[keep], dj[keep]
+
+
+def _disk_counts(mask: np.ndarray, disk) -> np.ndarray:
+    """For every cell, how many True cells of ``mask`` lie within the disk around it (FFT)."""
+    di, dj = disk
+    r = int(max(np.abs(di).max(), np.abs(dj).max()))
+    nx, ny = mask.shape
+    shape = (nx + 2 * r, ny + 2 * r)
+    k = np.zeros(shape)
+    k[di % shape[0], dj % shape[1]] = 1.0      # kernel centred at the origin (circular)
+    out = np.fft.irfft2(np.fft.rfft2(mask.astype(float), shape) * np.fft.rfft2(k), shape)
+    return np.rint(out[:nx, :ny]).astype(np.int32)
+
+
+class OccupancyGrid:
+    """Counted occupancy over a fixed window [x0, x0 + nx res) x [y0, y0 + ny res)."""
+
+    def __init__(self, origin, shape, params: GridParams = GridParams()):
+        self.params = params
+        self.res = float(params.resolution)
+        self.origin = np.asarray(origin, float)[:2]
+        self.nx, self.ny = int(shape[0]), int(shape[1])
+        if self.nx < 1 or self.ny < 1:
+            raise ValueError(f'grid shape must be positive, got {shape}')
+        self.occ = np.zeros((self.nx, self.ny), np.int32)
+        self.infl = np.zeros((self.nx, self.ny), np.int32)
+        self.seen_n = np.zeros((self.nx, self.ny), np.int32)   # Gaussians per cell (any)
+        self.seen = np.zeros((self.nx, self.ny), np.int32)
+        self._infl_disk = _disk((params.robot_radius + params.inflation_margin) / self.res)
+        self._seen_disk = _disk(params.known_radius / self.res)
+        self.version = 0
+        self._blocked = None
+
+    # --- construction ------------------------------------------------------------------
+    @classmethod
+    def from_map(cls, gmap, params: GridParams = GridParams(), bounds=None) -> 'OccupancyGrid':
+        """Grid over ``bounds`` (xmin, ymin, xmax, ymax) or the map's bounds plus padding."""
+        if bounds is None:
+            if len(gmap) == 0:
+                raise ValueError('cannot size an occupancy grid from an empty map; give bounds')
+            lo, hi = gmap.bounds()
+            bounds = (lo[0] - params.padding, lo[1] - params.padding,
+                      hi[0] + params.padding, hi[1] + params.padding)
+        xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+        if not (xmax > xmin and ymax > ymin) or not all(map(math.isfinite, (xmin, ymin, xmax, ymax))):
+            raise ValueError(f'invalid grid bounds {bounds}')
+        shape = (max(1, int(math.ceil((xmax - xmin) / params.resolution))),
+                 max(1, int(math.ceil((ymax - ymin) / params.resolution))))
+        grid = cls((xmin, ymin), shape, params)
+        grid.add(gmap.means, gmap.opacity)
+        return grid
+
+    # --- coordinates -------------------------------------------------------------------
+    def cell_of(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, float)
+        return np.floor((xy[..., :2] - self.origin) / self.res).astype(np.int64)
+
+    def center_of(self, ij) -> np.ndarray:
+        return self.origin + (np.asarray(ij, float) + 0.5) * self.res
+
+    def inside(self, ij) -> np.ndarray:
+        ij = np.asarray(ij)
+        return (ij[..., 0] >= 0) & (ij[..., 0] < self.nx) & (ij[..., 1] >= 0) & (ij[..., 1] < self.ny)
+
+    # --- incremental updates -----------------------------------------------------------
+    def _stamp(self, target, cells, disk, sign):
+        if len(cells) == 0:
+            return
+        di, dj = disk
+        ii = (cells[:, 0:1] + di[None]).ravel()
+        jj = (cells[:, 1:2] + dj[None]).ravel()
+        ok = (ii >= 0) & (ii < self.nx) & (jj >= 0) & (jj < self.ny)
+        np.add.at(target, (ii[ok], jj[ok]), sign)
+
+    def _apply(self, means, opacity, sign):
+        means = np.asarray(means, float).reshape(-1, 3)
+        opacity = np.asarray(opacity, float).reshape(-1)
+        if len(means) != len(opacity):
+            raise ValueError('means and opacity must have the same length')
+        finite = np.isfinite(means).all(axis=1) & np.isfinite(opacity)
+        means, opacity = means[finite], opacity[finite]
+        ij = self.cell_of(means)
+        ins = self.inside(ij)
+        ij, means, opacity = ij[ins], means[ins], opacity[ins]
+        p = self.params
+        obst = (opacity >= p.opacity_min) & (means[:, 2] >= p.z_min) & (means[:, 2] <= p.z_max)
+        flat = ij[:, 0] * self.ny + ij[:, 1]
+        for counts, derived, disk, sel in ((self.occ, self.infl, self._infl_disk, obst),
+                                           (self.seen_n, self.seen, self._seen_disk, slice(None))):
+            cells, n = np.unique(flat[sel], return_counts=True)
+            if len(cells) == 0:
+                continue
+            cf = counts.reshape(-1)
+            prev = cf[cells] > 0
+            cf[cells] += sign * n.astype(np.int32)
+            if (cf[cells] < 0).any():
+                raise ValueError('OccupancyGrid.remove: removing Gaussians that were never added')
+            # Only cells whose occupied/seen status flipped change the derived disks.
+            flipped = cells[(cf[cells] > 0) != prev]
+            if len(flipped) * len(disk[0]) > 2 * self.nx * self.ny:
+                # A big batch (a whole map): one FFT correlation beats stamping disks.
+                derived[:] = _disk_counts(counts > 0, disk)
+            else:
+                self._stamp(derived, np.stack([flipped // self.ny, flipped % self.ny], axis=1), disk, sign)
+        self.version += 1
+        self._blocked = None
+
+    def add(self, means, opacity) -> None:
+        """Account for newly added Gaussians (means (N,3), opacity (N,))."""
+        self._apply(means, opacity, +1)
+
+    def remove(self, means, opacity) -> None:
+        """Undo :meth:`add` for Gaussians that left the map (same means/opacity as added)."""
+        self._apply(means, opacity, -1)
+
+    # --- queries -------------------------------------------------------------------------
+    @property
+    def blocked(self) -> np.ndarray:
+        """(nx, ny) bool: cells the robot's centre may not enter."""
+        if self._blocked is None:
+            b = self.infl > 0
+            if not self.params.unknown_free:
+                b |= self.seen == 0
+            self._blocked = b
+        return self._blocked
+
+    def is_free(self, xy) -> np.ndarray:
+        ij = self.cell_of(xy)
+        ins = self.inside(ij)
+        out = np.zeros(ij.shape[:-1], bool)
+        out[ins] = ~self.blocked[ij[ins][..., 0], ij[ins][..., 1]]
+        return out
+
+    def segment_free(self, a, b) -> bool:
+        """Whether the straight segment a -> b crosses only free cells (exact cell traversal:
+        every cell the segment passes through, found from its grid-line crossings)."""
+        a, b = np.asarray(a, float)[:2], np.asarray(b, float)[:2]
+        ga, gb = (a - self.origin) / self.res, (b - self.origin) / self.res
+        d = gb - ga
+        ts = [np.array([0.0, 1.0])]
+        for k in range(2):
+            if abs(d[k]) > 1e-12:
+                lo, hi = sorted((ga[k], gb[k]))
+                lines = np.arange(math.floor(lo) + 1, math.ceil(hi))
+                ts.append((lines - ga[k]) / d[k])
+        t = np.unique(np.concatenate(ts))
+        mid = 0.5 * (t[:-1] + t[1:]) if len(t) > 1 else t
+        pts = a + mid[:, None] * (b - a)
+        return bool(self.is_free(pts).all() and self.is_free(np.stack([a, b])).all())
+
+
+@dataclass
+class PlanResult:
+    ok: bool
+    poses: np.ndarray            # (K, 3) x, y, yaw; empty when not ok
+    cells: np.ndarray            # (C, 2) raw A* cells
+    reason: str                  # '' when ok
+    expanded: int
+    plan_ms: float
+    start_moved: bool = False
+    goal_moved: bool = False
+
+
+class AStarPlanner:
+    """A* with octile heuristic; ``heuristic_weight`` > 1 gives weighted A* (cost <= weight x optimal)."""
+
+    def __init__(self, grid: OccupancyGrid, pose_spacing: Optional[float] = None,
+                 heuristic_weight: float = 1.5):
+        if not heuristic_weight >= 1.0:
+            raise ValueError(f'heuristic_weight must be >= 1, got {heuristic_weight}')
+        self.heuristic_weight = float(heuristic_weight)
+        self.grid = grid
+        self.pose_spacing = pose_spacing or 2.0 * grid.res
+
+    def _nearest_free(self, ij) -> Optional[int]:
+        g = self.grid
+        ny = g.ny
+        if not g.inside(np.asarray(ij)):
+            return None
+        free = ~g.blocked
+        if not free.any():
+            return None
+        ii, jj = np.nonzero(free)
+        d2 = (ii - ij[0]) ** 2 + (jj - ij[1]) ** 2
+        k = int(np.argmin(d2))
+        return int(ii[k] * ny + jj[k])
+
+    def plan(self, start_xy, goal_xy) -> PlanResult:
+        t0 = time.perf_counter()
+        g = self.grid
+        nx, ny = g.nx, g.ny
+        s_ij, g_ij = g.cell_of(np.asarray(start_xy, float)[:2]), g.cell_of(np.asarray(goal_xy, float)[:2])
+        if not (g.inside(s_ij) and g.inside(g_ij)):
+            return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64),
+                              'start or goal outside the grid', 0, (time.perf_counter() - t0) * 1e3)
+        blocked = g.blocked.ravel()
+        s, goal = int(s_ij[0] * ny + s_ij[1]), int(g_ij[0] * ny + g_ij[1])
+        start_moved = goal_moved = False
+        if blocked[s]:   # robot inside the inflation: leave it toward the nearest free cell
+            s2 = self._nearest_free(s_ij)
+            if s2 is None:
+                return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64),
+                                  'no free cell in the grid', 0, (time.perf_counter() - t0) * 1e3)
+            s, start_moved = s2, True
+        if blocked[goal]:
+            g2 = self._nearest_free(g_ij)
+            if g2 is None:
+                return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64),
+                                  'no free cell for the goal', 0, (time.perf_counter() - t0) * 1e3)
+            goal, goal_moved = g2, True
+        cells, expanded = self._astar(s, goal, g.blocked)
+        if cells is None:
+            return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64), 'no path', expanded,
+                              (time.perf_counter() - t0) * 1e3, start_moved, goal_moved)
+        ij = np.stack([np.asarray(cells) // ny, np.asarray(cells) % ny], axis=1)
+        pts = g.center_of(ij)
+        # The path starts at the robot (ahead of the free cell it was moved to) and ends at
+        # the goal when the goal is free.
+        if start_moved:
+            pts = np.vstack([np.asarray(start_xy, float)[:2], pts])
+        else:
+            pts[0] = np.asarray(start_xy, float)[:2]
+        if not goal_moved:
+            pts[-1] = np.asarray(goal_xy, float)[:2]
+        pts = self._shortcut(pts)
+        poses = _resample(pts, self.pose_spacing)
+        return PlanResult(True, poses, ij, '', expanded, (time.perf_counter() - t0) * 1e3,
+                          start_moved, goal_moved)
+
+    def _astar(self, s, goal, blocked_grid):
+        """A* over the grid padded with a blocked border (no bounds checks in the loop).
+
+        s, goal: flat indices into the unpadded (nx, ny) grid. Returns (cells, expanded).
+        """
+        nx, ny = blocked_grid.shape
+        W = ny + 2
+        pad = np.ones((nx + 2, W), np.uint8)
+        pad[1:-1, 1:-1] = blocked_grid
+        blocked = bytearray(pad.tobytes())
+        closed = bytearray(len(blocked))
+        to_pad = lambda c: (c // ny + 1) * W + (c % ny + 1)  # noqa: E731
+        sp, gp = to_pad(s), to_pad(goal)
+        gi, gj = divmod(gp, W)
+        wgt = self.heuristic_weight
+        INF = math.inf
+        gscore = [INF] * len(blocked)
+        parent = [-1] * len(blocked)
+        gscore[sp] = 0.0
+        k = SQRT2 - 2.0
+
+        def h(c):
+            di, dj = divmod(c, W)
+            di, dj = abs(di - gi), abs(dj - gj)
+            return wgt * ((di + dj) + k * (di if di < dj else dj))
+
+        # (offset, cost, the two orthogonal cells a diagonal must not cut through)
+        steps = ((1, 1.0, 0, 0), (-1, 1.0, 0, 0), (W, 1.0, 0, 0), (-W, 1.0, 0, 0),
+                 (W + 1, SQRT2, W, 1), (W - 1, SQRT2, W, -1),
+                 (-W + 1, SQRT2, -W, 1), (-W - 1, SQRT2, -W, -1))
+        h0 = h(sp)
+        heap = [(h0, h0, sp)]
+        push, pop = heapq.heappush, heapq.heappop
+        expanded = 0
+        while heap:
+            _, _, c = pop(heap)
+            if closed[c]:
+                continue
+            closed[c] = 1
+            expanded += 1
+            if c == gp:
+                path = [c]
+                while c != sp:
+                    c = parent[c]
+                    path.append(c)
+                path.reverse()
+                return [(p // W - 1) * ny + (p % W - 1) for p in path], expanded
+            gc = gscore[c]
+            for o, w, a, b in steps:
+                n = c + o
+                if blocked[n] or closed[n] or (a and (blocked[c + a] or blocked[c + b])):
+                    continue
+                ng = gc + w
+                if ng < gscore[n]:
+                    gscore[n] = ng
+                    parent[n] = c
+                    hn = h(n)
+                    # Ties on f go to the deeper node (smaller h): fewer expansions in open space.
+                    push(heap, (ng + hn, hn, n))
+        return None, expanded
+
+    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
+        """Line-of-sight shortening: from each kept vertex jump to a far visible vertex
+        (exponential then binary search over the path, O(log K) segment checks per vertex)."""
+        if len(pts) <= 2:
+            return pts
+        free = self.grid.segment_free
+        out = [pts[0]]
+        i, last = 0, len(pts) - 1
+        while i < last:
+            good, step = i + 1, 1
+            while good + step <= last and free(pts[i], pts[good + step]):
+                good += step
+                step *= 2
+            hi = min(good + step, last + 1)      # first index known (or assumed) not visible
+            while hi - good > 1:
+                mid = (good + hi) // 2
+                if free(pts[i], pts[mid]):
+                    good = mid
+                else:
+                    hi = mid
+            out.append(pts[good])
+            i = good
+        return np.array(out)
+
+
+def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
+    """Polyline -> (K, 3) poses (x, y, yaw): its vertices plus points every <= spacing along
+    each segment (so consecutive poses stay on the checked polyline), yaw along the segment."""
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-12]
+    pts = pts[keep]
+    if len(pts) == 1:
+        return np.array([[pts[0, 0], pts[0, 1], 0.0]])
+    out = []
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
+        t = np.arange(n)[:, None] / n
+        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        out.append(np.hstack([a + t * (b - a), np.full((n, 1), yaw)]))
+    out.append(np.array([[pts[-1, 0], pts[-1, 1], out[-1][-1, 2]]]))
+    return np.vstack(out)
+
+
+class ReplanningPlanner:
+    """Keeps a path to the goal and replans when it has to (see module doc)."""
+
+    def __init__(self, grid: OccupancyGrid, max_deviation: float = 0.5, pose_spacing=None):
+        self.grid = grid
+        self.astar = AStarPlanner(grid, pose_spacing)
+        self.max_deviation = max_deviation
+        self.path: Optional[np.ndarray] = None
+        self.last: Optional[PlanResult] = None
+        self._goal = None
+        self._version = -1
+        self.replans = 0
+
+    def path_blocked(self, path: np.ndarray) -> bool:
+        if len(path) < 2:
+            return False
+        # The first segment may start inside the inflation (robot close to an obstacle).
+        return not all(self.grid.segment_free(path[k, :2], path[k + 1, :2]) for k in range(1, len(path) - 1))
+
+    def update(self, xy, goal_xy) -> Optional[np.ndarray]:
+        """The (K, 3) path to follow from xy, replanned if needed; None if there is no path."""
+        xy = np.asarray(xy, float)[:2]
+        goal_xy = np.asarray(goal_xy, float)[:2]
+        reason = None
+        if self.path is None or self._goal is None or not np.allclose(goal_xy, self._goal):
+            reason = 'new goal'
+        elif self.grid.version != self._version and self.path_blocked(self.path):
+            reason = 'path blocked'
+        elif np.min(np.linalg.norm(self.path[:, :2] - xy, axis=1)) > self.max_deviation:
+            reason = 'off path'
+        self._version = self.grid.version
+        if reason is None:
+            return self.path
+        self.last = self.astar.plan(xy, goal_xy)
+        self.replans += 1
+        self._goal = goal_xy
+        self.path = self.last.poses if self.last.ok else None
+        return self.path
