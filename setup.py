@@ -16,6 +16,7 @@ NODES = {
     'semantic_labeler': 'semsafe_ros.ros.labeler_node:main',
     'barrier_node': 'semsafe_ros.ros.barrier_node:main',
     'cbf_controller': 'semsafe_ros.ros.controller_node:main',
+    'astar_planner': 'semsafe_ros.ros.planner_node:main',
 }
 
 setup(

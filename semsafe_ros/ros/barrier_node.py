@@ -1,13 +1,297 @@
-"""`barrier_node` node (placeholder until the node-graph issue lands: comes up, logs, shuts down)."""
+"""`barrier_node`: labelled map + Odometry (+ plan) -> stamped barrier state at every odometry.
+
+A thin adapter over :class:`semsafe_ros.safety.barrier.SafetyBarrier` and, when
+``perception.enabled``, :class:`semsafe_ros.perception.utility.PerceptionUtility`.
+The map is decoded and indexed in its own callback group, and the new barrier
+replaces the old one in one assignment, so odometry keeps being answered with
+the previous map while a new one is built. h_p is evaluated on its own timer
+(rendering is slower than the odometry rate) and attached to every barrier
+state corrected to first order for the motion since it was computed.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
+from nav_msgs.msg import Odometry, Path
+from sensor_msgs.msg import JointState, PointCloud2
+from visualization_msgs.msg import Marker, MarkerArray
+
+from . import convert as cv
+from .common import (LATEST_QOS, MAP_QOS, STATE_QOS, Diagnostics, LatencyStats, RateMeter,
+                     Throttle, declare, extrinsic_matrix, OPTICAL_EXTRINSIC)
 from .node_main import run_node
 
 
 class BarrierNode(Node):
+    node_name = 'barrier_node'
+    executor_threads = 3
+
     def __init__(self):
-        super().__init__('barrier_node')
-        self.get_logger().info('barrier_node up')
+        super().__init__(self.node_name)
+        P = self._p = {}
+        P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame of the map and odometry')
+        P['epsilon'] = declare(self, 'epsilon', 0.1, 'AV@R level eps (confidence 1 - eps)',
+                               1e-4, 0.5)
+        P['beta'] = declare(self, 'beta', 0.0, 'soft-min sharpness; 0 = the rule '
+                            'log(M)/margin, recomputed as the map grows', 0.0, 1e6)
+        P['margin'] = declare(self, 'margin', 0.02, 'tolerated soft-min conservatism [m] '
+                              '(beta rule)', 1e-4, 1.0)
+        P['robot_radius'] = declare(self, 'robot_radius', 0.05, 'robot radius r_rob [m]',
+                                    0.0, 5.0)
+        P['opacity_min'] = declare(self, 'opacity_min', 0.1, 'Gaussians below this opacity '
+                                   'are not obstacles', 0.0, 1.0)
+        P['tolerance'] = declare(self, 'tolerance', 1e-4, 'certified interval width [m]',
+                                 1e-8, 1.0)
+        P['prior_position_var'] = declare(self, 'prior_position_var', 0.0,
+                                          'Sigma_pos of Gaussians without information [m^2]',
+                                          0.0, 1.0)
+        P['h_cap'] = declare(self, 'h_cap', 100.0, 'h_s reported when no obstacle counts '
+                             '(empty or fully transparent map) [m]', 1.0, 1e6)
+        P['markers_rate_hz'] = declare(self, 'markers_rate_hz', 2.0, 'MarkerArray rate; 0 = '
+                                       'off', 0.0, 30.0)
+        P['attention_top_k'] = declare(self, 'attention_top_k', 50, 'Gaussians drawn with '
+                                       'their soft-min weight', 1, 10000)
+        P['slice_half_width'] = declare(self, 'slice_half_width', 1.5, 'half width of the '
+                                        'h_s = 0 slice around the robot [m]', 0.1, 50.0)
+        P['slice_cells'] = declare(self, 'slice_cells', 30, 'slice grid cells per side', 4,
+                                   200)
+        P['perception.enabled'] = declare(self, 'perception.enabled', False,
+                                          'evaluate h_p (the perception row) and send it')
+        P['perception.rate_hz'] = declare(self, 'perception.rate_hz', 2.0,
+                                          'h_p evaluation rate', 0.1, 50.0)
+        P['perception.info_threshold'] = declare(self, 'perception.info_threshold', 0.05,
+                                                 'I_c: h_p = I - I_c', -1e6, 1e6)
+        P['perception.max_age'] = declare(self, 'perception.max_age', 2.0, 'h_p older than '
+                                          'this is not sent (perception_active = 0) [s]',
+                                          0.05, 60.0)
+        P['camera_extrinsic'] = declare(self, 'camera_extrinsic', OPTICAL_EXTRINSIC,
+                                        'base_T_camera(optical) [tx,ty,tz,qw,qx,qy,qz]')
+        from ..map.gaussians import PositionUncertainty
+        from ..safety.barrier import BarrierParams
+        self.params = BarrierParams(
+            epsilon=P['epsilon'], beta=P['beta'] or None, robot_radius=P['robot_radius'],
+            opacity_min=P['opacity_min'], tolerance=P['tolerance'], margin=P['margin'],
+            uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
+        self.mount_T = extrinsic_matrix(P['camera_extrinsic'])
+
+        self.barrier = None     # SafetyBarrier of the current map (swapped whole)
+        self.gmap = None
+        self.perception = None  # PerceptionUtility of the current map
+        self.plan = None        # (K, 3)
+        self.last_state = None  # cv.OdomState
+        self.h_p = None         # (h_p, grad (4,), pose (4,), monotonic time)
+        self.log = Throttle(self.get_logger())
+        self.diag = Diagnostics(self)
+        self.rate = RateMeter()
+        self.lat = LatencyStats()
+
+        map_group = MutuallyExclusiveCallbackGroup()
+        self.pub_state = self.create_publisher(JointState, 'barrier_state', STATE_QOS)
+        self.pub_markers = self.create_publisher(MarkerArray, 'barrier_markers', 2)
+        self.create_subscription(PointCloud2, 'map/labelled', self.on_map, MAP_QOS,
+                                 callback_group=map_group)
+        self.create_subscription(Odometry, 'odom', self.on_odom, LATEST_QOS)
+        self.create_subscription(Path, 'plan', self.on_plan, MAP_QOS)
+        if P['markers_rate_hz'] > 0:
+            self.create_timer(1.0 / P['markers_rate_hz'], self.publish_markers,
+                              callback_group=MutuallyExclusiveCallbackGroup())
+        if P['perception.enabled']:
+            self.create_timer(1.0 / P['perception.rate_hz'], self.update_perception,
+                              callback_group=MutuallyExclusiveCallbackGroup())
+        self.diag.status(Diagnostics.WARN, 'waiting for the labelled map')
+        self.get_logger().info(f'barrier_node up (perception '
+                               f'{"on" if P["perception.enabled"] else "off"})')
+
+    # ------------------------------------------------------------------ inputs
+    def on_map(self, msg: PointCloud2):
+        from ..safety.barrier import SafetyBarrier
+        t0 = time.perf_counter()
+        try:
+            gmap = cv.cloud_to_map(msg)
+            if msg.header.frame_id and msg.header.frame_id != self._p['frame_id']:
+                raise ValueError(f'map frame {msg.header.frame_id!r} is not '
+                                 f'{self._p["frame_id"]!r}')
+            barrier = SafetyBarrier(gmap, self.params)
+        except ValueError as e:
+            self.diag.count('maps_rejected')
+            self.log('error', 'map', f'labelled map rejected, keeping the previous one: {e}')
+            return
+        perception = None
+        if self._p['perception.enabled'] and len(gmap):
+            perception = self._make_perception(gmap, barrier)
+        self.gmap, self.barrier, self.perception = gmap, barrier, perception
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.diag.set('map_gaussians', len(gmap))
+        self.diag.set('map_obstacles', barrier.total)
+        self.diag.set('map_build_ms', ms)
+        self.diag.count('maps_received')
+        self.get_logger().info(f'map: {len(gmap)} Gaussians ({barrier.total} obstacles), '
+                               f'indexed in {ms:.0f} ms')
+
+    def _make_perception(self, gmap, barrier):
+        from ..perception.pose import CameraMount
+        from ..perception.utility import PerceptionParams, PerceptionUtility
+        try:
+            return PerceptionUtility(
+                gmap, mount=CameraMount(matrix=self.mount_T),
+                params=PerceptionParams(info_threshold=self._p['perception.info_threshold'],
+                                        opacity_min=self._p['opacity_min']),
+                min_rho_fn=barrier.min_rho)
+        except ValueError as e:
+            self.log('error', 'perception', f'perception off for this map: {e}')
+            return None
+
+    def on_plan(self, msg: Path):
+        try:
+            pts = cv.path_to_array(msg)
+        except ValueError as e:
+            self.log('warn', 'plan', f'plan rejected: {e}')
+            return
+        self.plan = pts if len(pts) >= 2 else None
+
+    def on_odom(self, msg: Odometry):
+        t0 = time.perf_counter()
+        try:
+            s = cv.odometry_to_state(msg)
+        except ValueError as e:
+            self.diag.count('odom_rejected')
+            self.log('warn', 'odom', f'odometry rejected: {e}')
+            return
+        self.last_state = s
+        barrier = self.barrier
+        if barrier is None:
+            self.log('warn', 'nomap', 'odometry but no labelled map yet: no barrier state sent '
+                     '(the controller holds the robot)')
+            return
+        p = s.position
+        v = barrier.evaluate(p)
+        cap = self._p['h_cap']
+        bl, bh = min(v.bound_low, cap), min(v.bound_high, cap)
+        h_s = bl  # the certified lower bound is what the controller must respect
+        ha, gp, pa = False, np.zeros(4), 0.0
+        hp = self.h_p
+        if hp is not None and time.monotonic() - hp[3] <= self._p['perception.max_age']:
+            dpose = np.array([s.x, s.y, s.z, s.yaw]) - hp[2]
+            dpose[3] = math.remainder(dpose[3], 2 * math.pi)
+            ha, gp = True, hp[1]
+            pa = hp[0] + float(gp @ dpose)  # first order to the pose of this odometry
+        state = cv.BarrierState(
+            stamp=cv.stamp_to_sec(msg.header.stamp), frame_id=self._p['frame_id'], h_s=h_s,
+            h_s_softmin=min(v.h_s, cap), bound_low=bl, bound_high=bh,
+            min_rho=min(v.min_rho, cap), grad=v.grad, hessian=v.hessian,
+            perception_active=ha, h_p=pa, grad_p=gp,
+            eval_state=np.array([s.x, s.y, s.z, s.yaw, s.v]), beta=v.beta,
+            evaluated=v.evaluated, total=v.total,
+            eval_ms=1e3 * (time.perf_counter() - t0))
+        try:
+            out = cv.barrier_state_to_msg(state)
+        except ValueError as e:
+            self.diag.count('states_not_finite')
+            self.log('error', 'nan', f'{e} at p={p.round(3).tolist()}')
+            return
+        out.header.stamp = msg.header.stamp
+        self.pub_state.publish(out)
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.lat.add(ms)
+        self.rate.tick()
+        lat = self.lat.summary()
+        self.diag.set('rate_hz', self.rate.rate())
+        self.diag.set('eval_ms_median', lat['median'])
+        self.diag.set('eval_ms_p99', lat['p99'])
+        self.diag.set('h_s', h_s)
+        self.diag.set('evaluated', v.evaluated)
+        self.diag.status(Diagnostics.OK if h_s > 0 else Diagnostics.WARN,
+                         'ok' if h_s > 0 else 'h_s <= 0: inside the safety margin')
+
+    # ------------------------------------------------------------------ perception
+    def update_perception(self):
+        pu, s = self.perception, self.last_state
+        if pu is None or s is None:
+            return
+        pose = np.array([s.x, s.y, s.z, s.yaw])
+        path = self.plan
+        try:
+            if path is not None:
+                # the part of the plan ahead of the robot
+                k = int(np.argmin(np.linalg.norm(path[:, :2] - pose[:2], axis=1)))
+                path = path[k:] if len(path) - k >= 2 else None
+            val = pu.evaluate(pose, path=path)
+        except (ValueError, RuntimeError) as e:
+            self.log('error', 'perception_eval', f'h_p evaluation failed: {e}')
+            return
+        if not (math.isfinite(val.h_p) and np.all(np.isfinite(val.grad_pose))):
+            self.log('error', 'perception_nan', 'h_p not finite; not sent')
+            return
+        self.h_p = (val.h_p, val.grad_pose.copy(), pose, time.monotonic())
+        self.diag.set('h_p', val.h_p)
+        self.diag.set('perception_ms', val.time_ms)
+        self.diag.set('perception_masked', val.masked)
+
+    # ------------------------------------------------------------------ markers
+    def publish_markers(self):
+        barrier, s, gmap = self.barrier, self.last_state, self.gmap
+        if barrier is None or s is None or gmap is None or not len(gmap):
+            return
+        stamp = self.get_clock().now().to_msg()
+        frame = self._p['frame_id']
+        arr = MarkerArray()
+        # attention: the Gaussians that carry the soft-min, sized by weight
+        idx, w = barrier.attention(s.position, self._p['attention_top_k'])
+        m = Marker(ns='attention', id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+        m.header.frame_id, m.header.stamp = frame, stamp
+        m.scale.x = m.scale.y = m.scale.z = 0.04
+        m.pose.orientation.w = 1.0
+        wmax = float(w.max()) if len(w) else 1.0
+        for i, wi in zip(idx, w):
+            m.points.append(_point(gmap.means[i]))
+            m.colors.append(_rgba(1.0, 1.0 - wi / wmax, 0.0, 0.9))
+        arr.markers.append(m)
+        # the h_s = 0 boundary slice at the robot's height: cells with h_s <= 0 in red
+        hw, n = self._p['slice_half_width'], self._p['slice_cells']
+        g = np.linspace(-hw, hw, n)
+        X, Y = np.meshgrid(s.x + g, s.y + g)
+        P = np.stack([X.ravel(), Y.ravel(), np.full(X.size, s.z)], axis=1)
+        h = barrier.evaluate_batch(P)['bound_low']
+        m = Marker(ns='h_s_slice', id=1, type=Marker.CUBE_LIST, action=Marker.ADD)
+        m.header.frame_id, m.header.stamp = frame, stamp
+        m.scale.x = m.scale.y = 2 * hw / n
+        m.scale.z = 0.01
+        m.pose.orientation.w = 1.0
+        for p, hv in zip(P, h):
+            if hv <= 0:
+                m.points.append(_point(p))
+                m.colors.append(_rgba(1.0, 0.0, 0.0, 0.35))
+        arr.markers.append(m)
+        # the perception mask G_Omega
+        pu = self.perception
+        m = Marker(ns='perception_mask', id=2, type=Marker.POINTS, action=Marker.ADD)
+        m.header.frame_id, m.header.stamp = frame, stamp
+        m.scale.x = m.scale.y = 0.02
+        m.pose.orientation.w = 1.0
+        m.color = _rgba(0.1, 0.6, 1.0, 0.8)
+        if pu is not None:
+            path = self.plan if self.plan is not None else pu.nominal_path(
+                [s.x, s.y, s.z, s.yaw])
+            ids = pu.masked(path)
+            for i in ids[:5000]:
+                m.points.append(_point(gmap.means[i]))
+        arr.markers.append(m)
+        self.pub_markers.publish(arr)
+
+
+def _point(p):
+    from geometry_msgs.msg import Point
+    return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+
+def _rgba(r, g, b, a):
+    from std_msgs.msg import ColorRGBA
+    return ColorRGBA(r=float(r), g=float(g), b=float(b), a=float(a))
 
 
 def main(args=None):

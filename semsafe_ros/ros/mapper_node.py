@@ -1,13 +1,273 @@
-"""`gaussian_mapper` node (placeholder until the node-graph issue lands: comes up, logs, shuts down)."""
+"""`gaussian_mapper`: RGB + depth + CameraInfo + Odometry -> the Gaussian map as PointCloud2.
+
+A thin adapter over :class:`semsafe_ros.mapping.fusion.GaussianFusion`.
+Frames are matched by header stamps: a depth image, the colour image within
+``sync_tolerance`` of it and the odometry interpolated at its stamp (the two
+odometry messages around it, both within ``sync_tolerance``); the camera pose
+is odometry * ``camera_extrinsic``. A frame whose odometry has not arrived
+yet waits up to ``odom_wait``; frames that arrive out of order are fused
+all the same (matching is by stamp). Frames with a wrong encoding, a size
+that does not match CameraInfo or too few valid depth pixels are skipped with
+a log line and a diagnostic counter.
+
+The map goes out on ``map/gaussians`` (transient-local) at ``publish_rate_hz``
+when it changed. ``~/save_map`` (std_srvs/Trigger) writes it as PLY to
+``save_path``; ``prior_map`` starts from a PLY.
+"""
+from __future__ import annotations
+
+import bisect
+import collections
+import math
+import os
+import time
+
+import numpy as np
 from rclpy.node import Node
 
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_srvs.srv import Trigger
+
+from . import convert as cv
+from .common import (MAP_QOS, SENSOR_QOS, Diagnostics, LatencyStats, OPTICAL_EXTRINSIC,
+                     RateMeter, Throttle, declare, extrinsic_matrix)
 from .node_main import run_node
+
+# Odometry messages further apart than this are not interpolated between [s].
+ODOM_MAX_GAP = 0.2
 
 
 class GaussianMapperNode(Node):
+    node_name = 'gaussian_mapper'
+
     def __init__(self):
-        super().__init__('gaussian_mapper')
-        self.get_logger().info('gaussian_mapper up')
+        super().__init__(self.node_name)
+        P = self._p = {}
+        P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame (the odometry frame)')
+        P['camera_extrinsic'] = declare(self, 'camera_extrinsic', OPTICAL_EXTRINSIC,
+                                        'base_T_camera(optical) [tx,ty,tz,qw,qx,qy,qz]')
+        P['sync_tolerance'] = declare(self, 'sync_tolerance', 0.02, 'largest stamp '
+                                      'difference between matched messages [s]', 0.0, 1.0)
+        P['odom_wait'] = declare(self, 'odom_wait', 0.5, 'how long a frame waits for its '
+                                 'odometry [s]', 0.0, 10.0)
+        P['max_pending'] = declare(self, 'max_pending', 10, 'frames kept waiting; the oldest '
+                                   'is dropped beyond this', 1, 1000)
+        P['depth_scale'] = declare(self, 'depth_scale', 1000.0, '16UC1 depth units per metre',
+                                   1e-3, 1e6)
+        P['min_valid_fraction'] = declare(self, 'min_valid_fraction', 0.02, 'skip frames '
+                                          'with fewer valid depth pixels', 0.0, 1.0)
+        P['publish_rate_hz'] = declare(self, 'publish_rate_hz', 1.0, 'map publication rate',
+                                       0.01, 30.0)
+        P['voxel_size'] = declare(self, 'voxel_size', 0.03, 'fusion voxel (map resolution) '
+                                  '[m]', 1e-3, 1.0)
+        P['pixel_stride'] = declare(self, 'pixel_stride', 2, 'use every k-th pixel', 1, 64)
+        P['min_depth'] = declare(self, 'min_depth', 0.1, 'valid depth from [m]', 0.0, 100.0)
+        P['max_depth'] = declare(self, 'max_depth', 6.0, 'valid depth up to [m]', 0.01, 100.0)
+        P['max_gaussians'] = declare(self, 'max_gaussians', 500000, 'map budget', 1,
+                                     100_000_000)
+        P['information'] = declare(self, 'information', True, 'accumulate the position '
+                                   'information H_i of every Gaussian')
+        P['prior_map'] = declare(self, 'prior_map', '', 'PLY to start from ("" = empty)')
+        P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
+                                 'writes the PLY')
+        from ..mapping.fusion import FusionParams, GaussianFusion
+        self.fusion = GaussianFusion(FusionParams(
+            voxel_size=P['voxel_size'], pixel_stride=P['pixel_stride'],
+            min_depth=P['min_depth'], max_depth=P['max_depth'],
+            depth_scale=P['depth_scale'], max_gaussians=P['max_gaussians'],
+            information=P['information']))
+        if P['prior_map']:
+            from ..map.ply import read_ply
+            if not os.path.isfile(P['prior_map']):
+                raise FileNotFoundError(f'prior_map {P["prior_map"]!r} not found')
+            self.fusion.load_prior(read_ply(P['prior_map']))
+        self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
+
+        self.camera = None          # PinholeCamera from CameraInfo
+        self.rgb = collections.deque(maxlen=30)    # (stamp, msg)
+        self.depth = collections.deque()           # (stamp, msg, monotonic arrival)
+        self.odom_t, self.odom_T = [], []          # sorted by stamp
+        self.dirty = bool(P['prior_map'])
+        self.last_fused_stamp = -math.inf
+        self.log = Throttle(self.get_logger())
+        self.diag = Diagnostics(self)
+        self.rate = RateMeter()
+        self.lat = LatencyStats(200)
+
+        self.pub_map = self.create_publisher(PointCloud2, 'map/gaussians', MAP_QOS)
+        self.create_subscription(Image, 'camera/color/image_raw', self.on_rgb, SENSOR_QOS)
+        self.create_subscription(Image, 'camera/depth/image_raw', self.on_depth, SENSOR_QOS)
+        self.create_subscription(CameraInfo, 'camera/camera_info', self.on_info, SENSOR_QOS)
+        self.create_subscription(Odometry, 'odom', self.on_odom, SENSOR_QOS)
+        self.create_service(Trigger, '~/save_map', self.on_save)
+        self.create_timer(1.0 / P['publish_rate_hz'], self.publish_map)
+        self.create_timer(0.1, self.process)  # frames waiting for odometry
+        self.diag.status(Diagnostics.WARN, 'waiting for frames')
+        self.get_logger().info('gaussian_mapper up' + (f' (prior {P["prior_map"]}, '
+                                                      f'{len(self.fusion)} Gaussians)'
+                                                      if P['prior_map'] else ''))
+        if self.dirty:
+            self.publish_map()
+
+    # ------------------------------------------------------------------ inputs
+    def on_info(self, msg: CameraInfo):
+        try:
+            self.camera = cv.to_pinhole(cv.camera_info_to_model(msg))
+        except ValueError as e:
+            self.diag.count('camera_info_rejected')
+            self.log('error', 'info', f'CameraInfo rejected: {e}')
+
+    def on_rgb(self, msg: Image):
+        self.rgb.append((cv.stamp_to_sec(msg.header.stamp), msg))
+
+    def on_depth(self, msg: Image):
+        self.depth.append((cv.stamp_to_sec(msg.header.stamp), msg, time.monotonic()))
+        while len(self.depth) > self._p['max_pending']:
+            self.depth.popleft()
+            self.diag.count('frames_dropped_backlog')
+            self.log('warn', 'backlog', 'mapper behind: oldest waiting frame dropped')
+        self.process()
+
+    def on_odom(self, msg: Odometry):
+        try:
+            s = cv.odometry_to_state(msg)
+        except ValueError as e:
+            self.diag.count('odom_rejected')
+            self.log('warn', 'odom', f'odometry rejected: {e}')
+            return
+        k = bisect.bisect(self.odom_t, s.stamp)
+        self.odom_t.insert(k, s.stamp)
+        self.odom_T.insert(k, s.pose)
+        if len(self.odom_t) > 600:  # 20 s at 30 Hz
+            del self.odom_t[:100], self.odom_T[:100]
+        if self.depth:
+            self.process()
+
+    # ------------------------------------------------------------------ fusion
+    def _pose_at(self, t: float):
+        """Odometry interpolated at t: 'ok' + 4x4, 'wait' or 'none'."""
+        ts, tol = self.odom_t, self._p['sync_tolerance']
+        k = bisect.bisect_left(ts, t)
+        if k < len(ts) and ts[k] == t:
+            return 'ok', self.odom_T[k]
+        if 0 < k < len(ts):
+            t0, t1 = ts[k - 1], ts[k]
+            if t1 - t0 <= ODOM_MAX_GAP:
+                return 'ok', _interpolate(self.odom_T[k - 1], self.odom_T[k], (t - t0) / (t1 - t0))
+            j = k - 1 if t - t0 < t1 - t else k
+            return ('ok', self.odom_T[j]) if abs(ts[j] - t) <= tol else ('none', None)
+        if k == len(ts):  # newer than all odometry: it may still come
+            return ('ok', self.odom_T[-1]) if ts and t - ts[-1] <= tol else ('wait', None)
+        return ('ok', self.odom_T[0]) if ts[0] - t <= tol else ('none', None)
+
+    def _rgb_at(self, t: float):
+        best = min(self.rgb, key=lambda sm: abs(sm[0] - t), default=None)
+        if best is None or abs(best[0] - t) > self._p['sync_tolerance']:
+            return None
+        return best[1]
+
+    def process(self):
+        while self.depth:
+            t, dmsg, arrived = self.depth[0]
+            status, T = self._pose_at(t)
+            if status == 'wait' and time.monotonic() - arrived < self._p['odom_wait']:
+                return
+            self.depth.popleft()
+            if status != 'ok':
+                self.diag.count('frames_no_odometry')
+                self.log('warn', 'sync_odom', f'frame at {t:.3f} s: no odometry within '
+                         f'{self._p["sync_tolerance"]} s; skipped')
+                continue
+            rmsg = self._rgb_at(t)
+            if rmsg is None:
+                self.diag.count('frames_no_rgb')
+                self.log('warn', 'sync_rgb', f'frame at {t:.3f} s: no colour image within '
+                         f'{self._p["sync_tolerance"]} s; skipped')
+                continue
+            self._integrate(t, rmsg, dmsg, T)
+
+    def _integrate(self, t, rmsg, dmsg, T_base):
+        if self.camera is None:
+            self.diag.count('frames_no_camera_info')
+            self.log('warn', 'noinfo', 'frame before any CameraInfo; skipped')
+            return
+        try:
+            rgb = cv.image_to_rgb(rmsg)
+            depth, bad = cv.image_to_depth_m(dmsg, self._p['depth_scale'])
+            cam = self.camera
+            if depth.shape != (cam.height, cam.width) or rgb.shape[:2] != depth.shape:
+                raise ValueError(f'image sizes rgb {rgb.shape[1]}x{rgb.shape[0]}, depth '
+                                 f'{depth.shape[1]}x{depth.shape[0]} do not match CameraInfo '
+                                 f'{cam.width}x{cam.height}')
+        except ValueError as e:
+            self.diag.count('frames_rejected')
+            self.log('error', 'frame', f'frame at {t:.3f} s rejected: {e}')
+            return
+        if 1.0 - bad < self._p['min_valid_fraction']:
+            self.diag.count('frames_no_valid_depth')
+            self.log('warn', 'depth', f'frame at {t:.3f} s: only {100 * (1 - bad):.1f}% valid '
+                     f'depth (NaN/zero); skipped')
+            return
+        if t < self.last_fused_stamp:
+            self.diag.count('frames_out_of_order')
+            self.log('info', 'order', f'frame at {t:.3f} s arrived after a newer one; fused '
+                     'by its own stamp')
+        t0 = time.perf_counter()
+        try:
+            st = self.fusion.integrate(rgb, depth, self.camera, T_base @ self.base_T_cam)
+        except ValueError as e:
+            self.diag.count('frames_rejected')
+            self.log('error', 'fusion', f'frame at {t:.3f} s not fused: {e}')
+            return
+        self.last_fused_stamp = max(self.last_fused_stamp, t)
+        self.dirty = True
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.lat.add(ms)
+        self.rate.tick()
+        self.diag.count('frames_fused')
+        self.diag.set('fuse_ms_median', self.lat.summary()['median'])
+        self.diag.set('fuse_rate_hz', self.rate.rate())
+        self.diag.set('map_gaussians', st.gaussians)
+        self.diag.set('invalid_depth_fraction', bad)
+        self.diag.status(Diagnostics.OK, 'mapping')
+
+    # ------------------------------------------------------------------ output
+    def publish_map(self):
+        if not self.dirty:
+            return
+        gmap = self.fusion.map
+        if len(gmap) == 0:
+            return
+        self.pub_map.publish(cv.map_to_cloud(gmap, self.get_clock().now().to_msg(),
+                                             self._p['frame_id']))
+        self.dirty = False
+        self.diag.count('maps_published')
+
+    def on_save(self, request, response):
+        from ..map.ply import write_ply
+        path = self._p['save_path']
+        try:
+            gmap = self.fusion.map
+            write_ply(path, gmap)
+            response.success, response.message = True, f'wrote {len(gmap)} Gaussians to {path}'
+        except (OSError, ValueError) as e:
+            response.success, response.message = False, f'could not save to {path}: {e}'
+        self.get_logger().info(response.message)
+        return response
+
+
+def _interpolate(T0, T1, a: float):
+    """Pose between T0 and T1: linear in position, normalised linear quaternion blend."""
+    q0 = np.array(cv.matrix_to_quat(T0[:3, :3]))
+    q1 = np.array(cv.matrix_to_quat(T1[:3, :3]))
+    if q0 @ q1 < 0:
+        q1 = -q1
+    q = (1 - a) * q0 + a * q1
+    T = np.eye(4)
+    T[:3, :3] = cv.quat_to_matrix(*q)
+    T[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
+    return T
 
 
 def main(args=None):

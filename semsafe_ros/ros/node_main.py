@@ -5,7 +5,8 @@ import signal
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
+                             SingleThreadedExecutor)
 
 
 def run_node(node_cls, args=None) -> int:
@@ -16,14 +17,27 @@ def run_node(node_cls, args=None) -> int:
     node = None
     try:
         node = node_cls()
-        executor = SingleThreadedExecutor()
+        # Nodes that decode big maps beside a fast loop ask for threads (callback groups).
+        threads = int(getattr(node, 'executor_threads', 1))
+        executor = (MultiThreadedExecutor(num_threads=threads) if threads > 1
+                    else SingleThreadedExecutor())
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as e:  # bad parameters or files at start-up: one clear line, exit 1
+        from rclpy.exceptions import InvalidParameterValueException
+        if not isinstance(e, (ValueError, FileNotFoundError, InvalidParameterValueException)):
+            raise
+        print(f'{getattr(node_cls, "node_name", node_cls.__name__)}: error: {e}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
     finally:
         if node is not None:
-            node.get_logger().info('shutting down')
+            if node.context.ok():
+                node.get_logger().info('shutting down')
+            else:  # after Ctrl-C the context is gone and /rosout with it
+                print(f'[{node.get_name()}] shutting down', file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0

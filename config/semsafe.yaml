@@ -1,0 +1,86 @@
+# Parameters of every semsafe_ros node, one section per node name
+# (`<node> --ros-args --params-file config/semsafe.yaml`). Every parameter a node
+# declares has its default here; the ranges live in the nodes' descriptors
+# (see docs/ros.md). Lengths in metres, times in seconds.
+gaussian_mapper:
+  ros__parameters:
+    frame_id: map
+    camera_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, -0.5]  # base_T_optical: tx ty tz qw qx qy qz
+    sync_tolerance: 0.02
+    odom_wait: 0.5
+    max_pending: 10
+    depth_scale: 1000.0
+    min_valid_fraction: 0.02
+    publish_rate_hz: 1.0
+    voxel_size: 0.03
+    pixel_stride: 2
+    min_depth: 0.1
+    max_depth: 6.0
+    max_gaussians: 500000
+    information: true
+    prior_map: ''
+    save_path: gaussian_map.ply
+
+semantic_labeler:
+  ros__parameters:
+    annotation_file: ''
+    class_table: ''
+    default_kappa: 1.0
+
+barrier_node:
+  ros__parameters:
+    frame_id: map
+    epsilon: 0.1
+    beta: 0.0            # 0: beta = log(M) / margin, recomputed as the map grows
+    margin: 0.02
+    robot_radius: 0.05
+    opacity_min: 0.1
+    tolerance: 0.0001
+    prior_position_var: 0.0
+    h_cap: 100.0
+    markers_rate_hz: 2.0
+    attention_top_k: 50
+    slice_half_width: 1.5
+    slice_cells: 30
+    camera_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, -0.5]
+    perception:
+      enabled: false
+      rate_hz: 2.0
+      info_threshold: 0.05
+      max_age: 2.0
+
+astar_planner:
+  ros__parameters:
+    frame_id: map
+    rate_hz: 2.0
+    resolution: 0.05
+    z_min: -1.0
+    z_max: 1.0
+    opacity_min: 0.1
+    robot_radius: 0.1
+    inflation_margin: 0.05
+    padding: 1.0
+    max_deviation: 0.5
+
+cbf_controller:
+  ros__parameters:
+    rate_hz: 20.0
+    trigger: timer
+    output: ackermann
+    frame_id: base_link
+    odom_timeout: 0.25
+    barrier_timeout: 0.3
+    use_perception: true
+    wheelbase: 0.33
+    v_min: -0.3
+    v_max: 1.0
+    a_max: 1.0
+    a_brake: 2.0
+    steer_max: 0.45
+    k1: 2.0
+    k2: 2.0
+    gamma_p: 1.0
+    lambda_delta: 10.0
+    lookahead: 0.3
+    v_des: 0.5
+    goal_tolerance: 0.05

@@ -1,0 +1,140 @@
+"""`astar_planner`: labelled map + Odometry + goal -> nav_msgs/Path, replanned as the map grows.
+
+A thin adapter over :class:`semsafe_ros.control.planner.ReplanningPlanner` on
+an :class:`~semsafe_ros.control.planner.OccupancyGrid` projected from the map
+(opacity threshold, height band, inflation by the robot radius). The grid is
+rebuilt when a new map arrives; the planner replans on a new goal, a blocked
+path or when the robot left the path. The plan is transient-local so the
+barrier node and the controller get it whenever they start.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry, Path
+from sensor_msgs.msg import PointCloud2
+
+from . import convert as cv
+from .common import LATEST_QOS, MAP_QOS, Diagnostics, Throttle, declare
+from .node_main import run_node
+
+
+class AStarPlannerNode(Node):
+    node_name = 'astar_planner'
+    executable = 'astar_planner'
+    executor_threads = 2
+
+    def __init__(self):
+        super().__init__(self.node_name)
+        P = self._p = {}
+        P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame')
+        P['rate_hz'] = declare(self, 'rate_hz', 2.0, 'replanning check rate', 0.1, 50.0)
+        P['resolution'] = declare(self, 'resolution', 0.05, 'grid cell [m]', 0.005, 5.0)
+        P['z_min'] = declare(self, 'z_min', -1.0, 'obstacle height band, relative to the '
+                             'robot [m]', -100.0, 100.0)
+        P['z_max'] = declare(self, 'z_max', 1.0, 'obstacle height band, relative to the '
+                             'robot [m]', -100.0, 100.0)
+        P['opacity_min'] = declare(self, 'opacity_min', 0.1, 'obstacle opacity threshold',
+                                   0.0, 1.0)
+        P['robot_radius'] = declare(self, 'robot_radius', 0.1, 'inflation radius [m]', 0.0,
+                                    10.0)
+        P['inflation_margin'] = declare(self, 'inflation_margin', 0.05, 'extra inflation [m]',
+                                        0.0, 10.0)
+        P['padding'] = declare(self, 'padding', 1.0, 'grid beyond the map bounds [m]', 0.0,
+                               100.0)
+        P['max_deviation'] = declare(self, 'max_deviation', 0.5, 'replan when the robot is '
+                                     'this far off the path [m]', 0.01, 100.0)
+        if P['z_max'] < P['z_min']:
+            raise ValueError('z_max must be >= z_min')
+        self.gmap = None
+        self.grid = None
+        self.planner = None
+        self.odom = None
+        self.goal = None
+        self.log = Throttle(self.get_logger())
+        self.diag = Diagnostics(self)
+        self.pub = self.create_publisher(Path, 'plan', MAP_QOS)
+        self.create_subscription(PointCloud2, 'map/labelled', self.on_map, MAP_QOS,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(Odometry, 'odom', self.on_odom, LATEST_QOS)
+        self.create_subscription(PoseStamped, 'goal_pose', self.on_goal, MAP_QOS)
+        self.create_timer(1.0 / P['rate_hz'], self.replan)
+        self.diag.status(Diagnostics.WARN, 'waiting for map, odometry and goal')
+        self.get_logger().info('astar_planner up')
+        self._published = None
+
+    def on_map(self, msg: PointCloud2):
+        try:
+            self.gmap = cv.cloud_to_map(msg)
+        except ValueError as e:
+            self.log('error', 'map', f'map rejected: {e}')
+            return
+        self.grid = None  # rebuilt around the robot's height at the next replan
+
+    def on_odom(self, msg: Odometry):
+        try:
+            self.odom = cv.odometry_to_state(msg)
+        except ValueError as e:
+            self.log('warn', 'odom', f'odometry rejected: {e}')
+
+    def on_goal(self, msg: PoseStamped):
+        try:
+            self.goal = cv.pose_to_xyz_yaw(msg)
+        except ValueError as e:
+            self.log('warn', 'goal', f'goal rejected: {e}')
+
+    def _build_grid(self):
+        from ..control.planner import GridParams, OccupancyGrid, ReplanningPlanner
+        P, z = self._p, self.odom.z
+        params = GridParams(resolution=P['resolution'], z_min=z + P['z_min'],
+                            z_max=z + P['z_max'], opacity_min=P['opacity_min'],
+                            robot_radius=P['robot_radius'],
+                            inflation_margin=P['inflation_margin'], padding=P['padding'])
+        lo, hi = self.gmap.bounds()
+        pts = np.array([[lo[0], lo[1]], [hi[0], hi[1]], [self.odom.x, self.odom.y],
+                        self.goal[:2]])
+        bounds = (*(pts.min(0) - P['padding']), *(pts.max(0) + P['padding']))
+        self.grid = OccupancyGrid.from_map(self.gmap, params, bounds=bounds)
+        self.planner = ReplanningPlanner(self.grid, P['max_deviation'])
+
+    def replan(self):
+        if self.gmap is None or self.odom is None or self.goal is None or not len(self.gmap):
+            return
+        t0 = time.perf_counter()
+        try:
+            if self.grid is None or not self._goal_inside():
+                self._build_grid()
+            path = self.planner.update([self.odom.x, self.odom.y], self.goal[:2])
+        except ValueError as e:
+            self.log('error', 'plan', f'planning failed: {e}')
+            return
+        if path is None:
+            reason = self.planner.last.reason if self.planner.last else 'no path'
+            self.diag.status(Diagnostics.WARN, f'no path: {reason}')
+            self.log('warn', 'nopath', f'no path to the goal: {reason}')
+            return
+        self.diag.set('plan_ms', 1e3 * (time.perf_counter() - t0))
+        self.diag.set('replans', self.planner.replans)
+        self.diag.set('plan_poses', len(path))
+        self.diag.status(Diagnostics.OK, 'ok')
+        if path is self._published:
+            return
+        pts = np.column_stack([path[:, 0], path[:, 1], np.full(len(path), self.odom.z)])
+        self.pub.publish(cv.array_to_path(pts, self.get_clock().now().to_msg(),
+                                          self._p['frame_id']))
+        self._published = path
+
+    def _goal_inside(self) -> bool:
+        g = self.grid
+        ij = g.cell_of(np.array([self.goal[:2], [self.odom.x, self.odom.y]]))
+        return bool(np.all(g.inside(ij)))
+
+
+def main(args=None):
+    return run_node(AStarPlannerNode, args)
