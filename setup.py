@@ -17,6 +17,7 @@ NODES = {
     'barrier_node': 'semsafe_ros.ros.barrier_node:main',
     'cbf_controller': 'semsafe_ros.ros.controller_node:main',
     'astar_planner': 'semsafe_ros.ros.planner_node:main',
+    'sim_robot': 'semsafe_ros.ros.sim_node:main',
 }
 
 setup(

@@ -277,3 +277,40 @@ def run_episode(world: World, policy: Policy, steps: int, goal=None,
     clear = [r.contact.clearance for r in world.history] or [world.initial_contact.clearance]
     return EpisodeResult(len(world.history), first_hit is not None, first_hit,
                          float(min(clear)), goal_t is not None, goal_t, length)
+
+
+def initial_state(dyn: Dynamics, start) -> np.ndarray:
+    """The model's state at rest at ``start`` = (x, y, z, yaw) (ground models take z from
+    the model, the double integrator from ``start``)."""
+    s = np.asarray(start, dtype=np.float64).reshape(-1)
+    if s.shape[0] == 3:
+        s = np.r_[s, 0.0]
+    x, y, z, yaw = s[:4]
+    if isinstance(dyn, Ackermann):
+        return np.array([x, y, yaw, 0.0])
+    if isinstance(dyn, Unicycle):
+        return np.array([x, y, yaw])
+    if isinstance(dyn, DoubleIntegrator):
+        return np.array([x, y, z, 0.0, 0.0, 0.0])
+    raise TypeError(f'no initial state rule for {type(dyn).__name__}')
+
+
+def build_world(scene: Scene, dynamics: str = 'ackermann', height: float = 0.25,
+                robot_radius: float = 0.2, config: WorldConfig = None, start=None,
+                with_camera: bool = True, **dyn_kwargs) -> World:
+    """The one way the CLI, the experiments and the ``sim_robot`` node make a world,
+    so that the same arguments give the same trajectories everywhere.
+
+    Ground models move in the plane z = ``height`` (the robot's centre, where the
+    barrier is evaluated); the robot starts at rest at ``start`` (default: the
+    scene's start pose).
+    """
+    from semsafe_ros.control.dynamics import make_dynamics
+    if dynamics in ('unicycle', 'ackermann'):
+        dyn_kwargs.setdefault('z', height)
+    dyn = make_dynamics(dynamics, **dyn_kwargs)
+    st = np.asarray(scene.start if start is None else start, dtype=np.float64).copy()
+    if dynamics == 'double-integrator' and st.shape[0] >= 3 and scene.mesh is not None:
+        st[2] = height
+    return World(scene, dyn, initial_state(dyn, st), config, robot_radius=robot_radius,
+                 with_camera=with_camera)
