@@ -43,15 +43,19 @@ def test_clearance_matches_reference_and_finite_differences():
     s6 = sym6(random_spd(rng, n))
     kappa = rng.uniform(0.3, 2.0, n)
     c, rr = c_epsilon(0.1), 0.05
-    rho, g, H6 = clearance_terms(r, s6, kappa, c, rr)
+    rho, g, H6 = clearance_terms(r.T, s6.T, kappa, c, rr)
+    g, H6 = g.T, H6.T
+    np.testing.assert_allclose(clearance_terms(r.T, s6.T, kappa, c, rr, order=0), rho, rtol=1e-12)
     av, _, _ = avar_distance(r, np.zeros((n, 3)), s6, c)
     np.testing.assert_allclose(rho, kappa * (av - rr), rtol=1e-12, atol=1e-14)
     h = 1e-6
     for k in range(3):
         dr = np.zeros(3)
         dr[k] = h
-        rp, gp, _ = clearance_terms(r + dr, s6, kappa, c, rr)
-        rm, gm, _ = clearance_terms(r - dr, s6, kappa, c, rr)
+        rp, gp, _ = clearance_terms((r + dr).T, s6.T, kappa, c, rr)
+        gp = gp.T
+        rm, gm, _ = clearance_terms((r - dr).T, s6.T, kappa, c, rr)
+        gm = gm.T
         np.testing.assert_allclose(g[:, k], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-6)
         H = sym6_to_matrices(H6)
         np.testing.assert_allclose(H[:, :, k], (gp - gm) / (2 * h), rtol=1e-4, atol=1e-4)
@@ -64,10 +68,11 @@ def test_degenerate_covariances_and_robot_at_mean():
     zero = np.zeros((1, 6))
     for s6 in (flat, needle, zero):
         for r in (np.array([[0.0, 0.0, 0.3]]), np.array([[0.3, 0.0, 0.0]]), np.zeros((1, 3))):
-            rho, g, H = clearance_terms(r, s6, np.ones(1), c, rr)
+            rho, g, H = clearance_terms(r.T, s6.T, np.ones(1), c, rr)
+            assert rho[0] == pytest.approx(clearance_terms(r.T, s6.T, 1.0, c, rr, order=0)[0])
             assert np.isfinite(rho).all() and np.isfinite(g).all() and np.isfinite(H).all()
     # along the needle the spread is its length, across it zero
-    rho_along = clearance_terms(np.array([[0, 0, 0.3]]), needle, np.ones(1), c, 0.0, order=0)
-    rho_across = clearance_terms(np.array([[0.3, 0, 0]]), needle, np.ones(1), c, 0.0, order=0)
+    rho_along = clearance_terms(np.array([[0, 0, 0.3]]).T, needle.T, np.ones(1), c, 0.0, order=0)
+    rho_across = clearance_terms(np.array([[0.3, 0, 0]]).T, needle.T, np.ones(1), c, 0.0, order=0)
     assert rho_along[0] == pytest.approx(0.3 - c * 0.1, abs=1e-9)
     assert rho_across[0] == pytest.approx(0.3, abs=1e-9)

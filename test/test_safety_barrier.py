@@ -23,7 +23,7 @@ def brute_rho(gmap, p, params):
     keep = gmap.opacity_mask(params.opacity_min)
     sub = gmap.subset(keep)
     cov = sub.geometric_covariance() + sub.position_covariance(params.uncertainty)
-    return clearance_terms(np.asarray(p)[None] - sub.means, sym6(cov), sub.kappa_or_ones(),
+    return clearance_terms((np.asarray(p)[None] - sub.means).T, sym6(cov).T, sub.kappa_or_ones(),
                            c_epsilon(params.epsilon), params.robot_radius, order=0)
 
 
@@ -79,7 +79,7 @@ def test_gradient_and_hessian_against_torch_autograd():
     bar = SafetyBarrier(gmap, BarrierParams(beta=40.0))
     st_ = bar.index.store
     T = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
-    means, s6, kap = T(st_.means), T(st_.s6), T(st_.kappa)
+    means, s6, kap = T(st_.means.T), T(st_.s6.T), T(st_.kappa)
     tb = TorchBarrier(bar, device='cpu')
     for p in rng.uniform(-1.2, 1.2, (4, 3)):
         f = lambda x: softmin_barrier(x, means, s6, kap, bar.c_eps, 0.05, 40.0)  # noqa: E731

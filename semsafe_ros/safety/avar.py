@@ -85,14 +85,15 @@ def avar_distance(P: np.ndarray, means: np.ndarray, s6: np.ndarray, c_eps: float
     return m - c_eps * s, m, s
 
 
-def clearance_terms(r: np.ndarray, s6: np.ndarray, kappa: np.ndarray, c_eps: float,
+def clearance_terms(r: np.ndarray, s6: np.ndarray, kappa, c_eps: float,
                     robot_radius: float, order: int = 2):
     """Semantic clearance ``rho = kappa (m - c_eps s - r_rob)`` and its derivatives.
 
-    ``r`` (J, 3) is ``p - mu`` for each (query, Gaussian) pair, ``s6`` (J, 6)
-    the total covariance in SYM6 order, ``kappa`` (J,). Returns ``rho`` (J,),
-    and for ``order >= 1`` the gradient (J, 3) w.r.t. p, for ``order >= 2`` the
-    Hessian as (J, 6) in SYM6 order.
+    Column layout (one column per (query, Gaussian) pair, for fast numpy):
+    ``r`` (3, J) is ``p - mu``, ``s6`` (6, J) the total covariance in SYM6
+    order, ``kappa`` (J,) or a scalar. Returns ``rho`` (J,), and for
+    ``order >= 1`` the gradient (3, J) w.r.t. p, for ``order >= 2`` the Hessian
+    as (6, J) in SYM6 order.
 
     Derivation (with ``t = r.r``, ``u = Sigma r``, ``f = s^2 = r.u / t``,
     ``a = u - f r``): ``grad m = r/m``, ``grad s = a / (t s)``,
@@ -101,15 +102,30 @@ def clearance_terms(r: np.ndarray, s6: np.ndarray, kappa: np.ndarray, c_eps: flo
     A robot closer than M_FLOOR to a mean is moved to ``mu + M_FLOOR e_x``;
     a spread below sqrt(S2_FLOOR) is held constant (zero derivatives).
     """
-    r = np.asarray(r, dtype=np.float64)
-    t = np.einsum('ij,ij->i', r, r)
+    r0, r1, r2 = r[0], r[1], r[2]
+    t = r0 * r0
+    t += r1 * r1
+    t += r2 * r2
     close = t < M_FLOOR * M_FLOOR
     if close.any():
-        r = r.copy()
-        r[close] = (M_FLOOR, 0.0, 0.0)
-        t = np.where(close, M_FLOOR * M_FLOOR, t)
-    r0, r1, r2 = r[:, 0], r[:, 1], r[:, 2]
-    S00, S11, S22, S01, S02, S12 = s6.T
+        r = np.array(r, dtype=np.float64)
+        r[:, close] = np.array([[M_FLOOR], [0.0], [0.0]])
+        r0, r1, r2 = r[0], r[1], r[2]
+        t[close] = M_FLOOR * M_FLOOR
+    S00, S11, S22, S01, S02, S12 = s6[0], s6[1], s6[2], s6[3], s6[4], s6[5]
+    if order < 1:  # value only: the leanest expression (the exact path runs it on every Gaussian)
+        q = S00 * r0 * r0 + S11 * r1 * r1 + S22 * r2 * r2 + 2.0 * (
+            S01 * r0 * r1 + S02 * r0 * r2 + S12 * r1 * r2)
+        q /= t
+        np.maximum(q, S2_FLOOR, out=q)
+        s = np.sqrt(q, out=q)
+        m = np.sqrt(t, out=t)
+        s *= -c_eps
+        s += m
+        s -= robot_radius
+        if not np.isscalar(kappa) or kappa != 1.0:
+            s *= kappa
+        return s
     u0 = S00 * r0 + S01 * r1 + S02 * r2
     u1 = S01 * r0 + S11 * r1 + S12 * r2
     u2 = S02 * r0 + S12 * r1 + S22 * r2
@@ -119,34 +135,31 @@ def clearance_terms(r: np.ndarray, s6: np.ndarray, kappa: np.ndarray, c_eps: flo
     s = np.sqrt(np.maximum(f, S2_FLOOR))
     m = np.sqrt(t)
     rho = kappa * (m - c_eps * s - robot_radius)
-    if order < 1:
-        return rho
     inv_m = 1.0 / m
     inv_ts = inv_t / s
     if flat.any():
         inv_ts = np.where(flat, 0.0, inv_ts)
     a0, a1, a2 = u0 - f * r0, u1 - f * r1, u2 - f * r2
     cg = c_eps * inv_ts
-    grad = np.empty((r.shape[0], 3))
-    grad[:, 0] = kappa * (r0 * inv_m - cg * a0)
-    grad[:, 1] = kappa * (r1 * inv_m - cg * a1)
-    grad[:, 2] = kappa * (r2 * inv_m - cg * a2)
+    grad = np.empty((3, len(t)))
+    grad[0] = kappa * (r0 * inv_m - cg * a0)
+    grad[1] = kappa * (r1 * inv_m - cg * a1)
+    grad[2] = kappa * (r2 * inv_m - cg * a2)
     if order < 2:
         return rho, grad
     # hess rho / kappa = hess m - c hess s, assembled per unique entry.
     inv_m3 = inv_m * inv_m * inv_m
     two_t = 2.0 * inv_t
     aa = inv_ts * inv_t / (s * s)            # 1 / (t^2 s^3), zero when flat
-    hess = np.empty((r.shape[0], 6))
+    hess = np.empty((6, len(t)))
     rr = (r0, r1, r2)
     av = (a0, a1, a2)
-    Sig = {(0, 0): S00, (1, 1): S11, (2, 2): S22, (0, 1): S01, (0, 2): S02, (1, 2): S12}
     for k, (i, j) in enumerate(SYM6):
         ri, rj, ai, aj = rr[i], rr[j], av[i], av[j]
         hm = -ri * rj * inv_m3
-        hs = Sig[(i, j)] - two_t * (ri * aj + ai * rj)
+        hs = s6[k] - two_t * (ri * aj + ai * rj)
         if i == j:
             hm = hm + inv_m
             hs = hs - f
-        hess[:, k] = kappa * (hm - c_eps * (hs * inv_ts - ai * aj * aa))
+        hess[k] = kappa * (hm - c_eps * (hs * inv_ts - ai * aj * aa))
     return rho, grad, hess

@@ -227,6 +227,9 @@ class SafetyBarrier:
         parts = []
         for k0 in range(0, K, chunk):
             Pk = P[k0:k0 + chunk]
+            if exact and len(Pk) == 1:      # every row, no gather
+                parts.append(self._softmin(Pk, None, None, np.full(1, -np.inf), beta))
+                continue
             if exact:
                 n = idx.store.n
                 q = np.repeat(np.arange(len(Pk)), n)
@@ -241,51 +244,57 @@ class SafetyBarrier:
         return out
 
     def _softmin(self, P, q, rows, log_skipped, beta) -> dict:
-        """Shifted log-sum-exp over the (query, row) pairs, sorted by query."""
+        """Shifted log-sum-exp over (query, row) pairs sorted by query (rows=None: all rows,
+        one query)."""
         K = len(P)
         idx = self.index
         st = idx.store
-        r = P[q] - st.means[rows]
-        s6 = st.s6[rows]
-        kap = st.kappa[rows]
-        rho = clearance_terms(r, s6, kap, self.c_eps, self.params.robot_radius, order=0)
+        if rows is None:
+            r = P[0][:, None] - st.means
+            s6, kap, logw = st.s6, st.kappa, st.logw
+        else:
+            r = (P[q].T if K > 1 else P[0][:, None]) - st.means[:, rows]
+            s6, kap, logw = st.s6[:, rows], st.kappa[rows], st.logw[rows]
+        kv = idx.kappa_const if idx.uniform_kappa else kap
+        rho = clearance_terms(r, s6, kv, self.c_eps, self.params.robot_radius, order=0)
         if idx.n_alive < st.n:
-            rho = rho - st.logw[rows]            # rows that no longer count: rho = +inf
-        z = -beta * rho
+            rho -= logw                        # rows that no longer count: rho = +inf
+        z = rho * -beta
         if K == 1:
             starts = np.zeros(1, np.int64)
             zmax = np.array([z.max()])
-            e = np.exp(z - zmax[0])
+            e = np.exp(z - zmax[0], out=z)
             S = np.array([e.sum()])
-            min_rho = np.array([rho.min()])
+            min_rho = np.array([-zmax[0] / beta]) if beta > 0 else np.array([rho.min()])
+            evaluated = np.array([len(rho)])
         else:
             starts = np.searchsorted(q, np.arange(K))
             zmax = np.maximum.reduceat(z, starts)
             e = np.exp(z - zmax[q])
             S = np.add.reduceat(e, starts)
             min_rho = np.minimum.reduceat(rho, starts)
-        evaluated = np.diff(np.append(starts, len(q)))
+            evaluated = np.diff(np.append(starts, len(q)))
         with np.errstate(divide='ignore'):
             log_s = zmax + np.log(S)
         h = -log_s / beta
         low = -np.logaddexp(log_s, log_skipped) / beta
         # Derivatives only where the weight is representable.
         keep = np.nonzero(e > DERIV_WEIGHT_FLOOR)[0]
-        qk = q[keep]
-        _, g, H6 = clearance_terms(r[keep], s6[keep], kap[keep], self.c_eps,
+        _, g, H6 = clearance_terms(r[:, keep], s6[:, keep], kap[keep], self.c_eps,
                                    self.params.robot_radius, order=2)
-        w = e[keep] / S[qk]
-        gg6 = g[:, _I6] * g[:, _J6]
-        wg = w[:, None] * g
-        wH = w[:, None] * (H6 - beta * gg6)
+        gg6 = g[_I6] * g[_J6]
+        H6 -= beta * gg6
         if K == 1:
-            grad = wg.sum(axis=0)[None]
-            hs6 = wH.sum(axis=0)[None]
+            w = e[keep] / S[0]
+            grad = (g @ w)[None]
+            hs6 = (H6 @ w)[None]
         else:
-            grad = np.zeros((K, 3))
-            hs6 = np.zeros((K, 6))
-            np.add.at(grad, qk, wg)
-            np.add.at(hs6, qk, wH)
+            qk = q[keep]
+            w = e[keep] / S[qk]
+            grad = np.stack([np.bincount(qk, weights=g[k] * w, minlength=K) for k in range(3)],
+                            axis=1)
+            hs6 = np.stack([np.bincount(qk, weights=H6[k] * w, minlength=K) for k in range(6)],
+                           axis=1)
         hs6 += beta * grad[:, _I6] * grad[:, _J6]
         hess = np.empty((K, 3, 3))
         hess[:, _I6, _J6] = hs6
@@ -293,6 +302,12 @@ class SafetyBarrier:
         return {'h_s': h, 'grad': grad, 'hessian': hess, 'min_rho': min_rho,
                 'bound_low': np.minimum(low, h), 'bound_high': h.copy(),
                 'evaluated': evaluated.astype(np.int64)}
+
+    def _rho_rows(self, P, q, rows):
+        st = self.index.store
+        r = (P[q].T if len(P) > 1 else P[0][:, None]) - st.means[:, rows]
+        return clearance_terms(r, st.s6[:, rows], st.kappa[rows], self.c_eps,
+                               self.params.robot_radius, order=0) - st.logw[rows]
 
     # ---- other queries ---------------------------------------------------------
     def attention(self, p, top_k: int | None = None):
@@ -304,9 +319,7 @@ class SafetyBarrier:
         beta = self.beta
         q, rows, _ = self.index.select(P, beta, self.params.tolerance)
         st = self.index.store
-        rho = clearance_terms(P[q] - st.means[rows], st.s6[rows], st.kappa[rows], self.c_eps,
-                              self.params.robot_radius, order=0) - st.logw[rows]
-        z = -beta * rho
+        z = -beta * self._rho_rows(P, q, rows)
         e = np.exp(z - z.max())
         w = e / e.sum()
         order = np.argsort(-w, kind='stable')
@@ -322,11 +335,8 @@ class SafetyBarrier:
             return np.full(K, np.inf)
         out = np.full(K, np.inf)
         chunk = max(1, int(2_000_000 // max(self.index.n_cells, 1)))
-        st = self.index.store
         for k0 in range(0, K, chunk):
             Pk = P[k0:k0 + chunk]
             q, rows = self.index.select_min(Pk)
-            rho = clearance_terms(Pk[q] - st.means[rows], st.s6[rows], st.kappa[rows],
-                                  self.c_eps, self.params.robot_radius, order=0) - st.logw[rows]
-            np.minimum.at(out, q + k0, rho)
+            np.minimum.at(out, q + k0, self._rho_rows(Pk, q, rows))
         return out

@@ -52,8 +52,8 @@ class TorchBarrier:
         alive = np.isfinite(st.logw)
         to = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype,  # noqa: E731
                                        device=self.device)
-        self.means = to(st.means[alive])
-        self.s6 = to(st.s6[alive])
+        self.means = to(st.means[:, alive].T)
+        self.s6 = to(st.s6[:, alive].T)
         self.kappa = to(st.kappa[alive])
         self.total = int(alive.sum())
 

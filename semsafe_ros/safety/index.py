@@ -66,15 +66,18 @@ def choose_cell_size(means: np.ndarray, target: float = 48.0) -> float:
 class _Store:
     """Growable struct-of-arrays of per-Gaussian rows (amortised O(1) append)."""
 
+    # Column layout (rows = components, columns = Gaussians): the kernels read
+    # contiguous component rows, several times faster than (N, 3) strided access.
     FIELDS = (('means', (3,), np.float64), ('s6', (6,), np.float64), ('kappa', (), np.float64),
               ('rad', (), np.float64), ('logw', (), np.float64), ('src', (), np.int64),
               ('cell', (), np.int64))
+    _NAMES = frozenset(f[0] for f in FIELDS)
 
     def __init__(self, capacity: int):
         self.n = 0
         self.cap = max(int(capacity), 16)
         for name, shape, dt in self.FIELDS:
-            setattr(self, '_' + name, np.zeros((self.cap,) + shape, dtype=dt))
+            setattr(self, '_' + name, np.zeros(shape + (self.cap,), dtype=dt))
 
     def reserve(self, n: int) -> None:
         if n <= self.cap:
@@ -82,14 +85,14 @@ class _Store:
         cap = max(n, int(self.cap * 1.5))
         for name, shape, dt in self.FIELDS:
             old = getattr(self, '_' + name)
-            new = np.zeros((cap,) + shape, dtype=dt)
-            new[:self.n] = old[:self.n]
+            new = np.zeros(shape + (cap,), dtype=dt)
+            new[..., :self.n] = old[..., :self.n]
             setattr(self, '_' + name, new)
         self.cap = cap
 
-    def __getattr__(self, name):  # live views of the filled part
-        if name in {f[0] for f in _Store.FIELDS}:
-            return self.__dict__['_' + name][:self.__dict__['n']]
+    def __getattr__(self, name):  # live views of the filled part: (3, n), (6, n) or (n,)
+        if name in _Store._NAMES:
+            return self.__dict__['_' + name][..., :self.__dict__['n']]
         raise AttributeError(name)
 
 
@@ -123,10 +126,13 @@ class CellIndex:
         cell_of = np.repeat(np.arange(C), np.diff(np.append(starts, n)))
         st = _Store(int(n * 1.3) + 16)
         st.n = n
-        st.means[:] = means[order]
-        st.s6[:] = s6[order]
-        st.kappa[:] = kappa[order]
-        st.rad[:] = self.c_eps * smax[order] + self.robot_radius
+        means = means[order]
+        rad = self.c_eps * smax[order] + self.robot_radius
+        kappa = kappa[order]
+        st.means[:] = means.T
+        st.s6[:] = s6[order].T
+        st.kappa[:] = kappa
+        st.rad[:] = rad
         st.logw[:] = 0.0
         st.src[:] = src[order]
         st.cell[:] = cell_of
@@ -141,13 +147,13 @@ class CellIndex:
         self.count = (self.main_end - self.main_start).astype(np.float64)
         if C:
             red = lambda fn, a: fn.reduceat(a, starts, axis=0)  # noqa: E731
-            self.lo = red(np.minimum, st.means)
-            self.hi = red(np.maximum, st.means)
-            self.lo_in = red(np.minimum, st.means - st.rad[:, None])
-            self.hi_in = red(np.maximum, st.means + st.rad[:, None])
-            self.rmax = red(np.maximum, st.rad)
-            self.kmin = red(np.minimum, st.kappa)
-            self.kmax = red(np.maximum, st.kappa)
+            self.lo = red(np.minimum, means)
+            self.hi = red(np.maximum, means)
+            self.lo_in = red(np.minimum, means - rad[:, None])
+            self.hi_in = red(np.maximum, means + rad[:, None])
+            self.rmax = red(np.maximum, rad)
+            self.kmin = red(np.minimum, kappa)
+            self.kmax = red(np.maximum, kappa)
         else:
             self.lo = self.hi = self.lo_in = self.hi_in = np.zeros((0, 3))
             self.rmax = self.kmin = self.kmax = np.zeros(0)
@@ -202,9 +208,9 @@ class CellIndex:
 
     def rho_of(self, P, q, rows, order=0):
         st = self.store
-        out = clearance_terms(P[q] - st.means[rows], st.s6[rows], st.kappa[rows],
-                              self.c_eps, self.robot_radius, order)
-        return out
+        r = (P[q].T if len(P) > 1 else P[0][:, None]) - st.means[:, rows]
+        return clearance_terms(r, st.s6[:, rows], st.kappa[rows], self.c_eps,
+                               self.robot_radius, order)
 
     def _rho_hat(self, P, L):
         """An upper bound on min_i rho_i per query: the exact minimum over its most promising cell."""
@@ -216,33 +222,57 @@ class CellIndex:
         np.minimum.at(rho_hat, q1, rho1)
         return c1, rho_hat
 
-    def select(self, P: np.ndarray, beta: float, tolerance: float):
+    def select(self, P: np.ndarray, beta: float, tolerance: float, budget_share: float = 0.5):
         """Cells to evaluate for each query so the skipped mass is certified negligible.
 
-        Skips cell c when ``count_c exp(-beta (L_c - rho_hat)) <= expm1(beta tol) / C``,
-        so the skipped mass is at most ``expm1(beta tol) exp(-beta rho_hat)`` and the
-        interval width at most ``tol``. Returns ``(q, rows, log_skipped)`` with
-        ``log_skipped`` (K,) the log of the bound on the skipped mass
-        ``sum_skipped exp(-beta rho_i)`` (-inf when nothing was skipped).
+        With ``rho_hat`` an upper bound on min_i rho_i (so the evaluated mass is at
+        least ``exp(-beta rho_hat)``) and ``B = budget_share * expm1(beta tol)``, a
+        set of cells whose bounds ``sum_c count_c exp(-beta (L_c - rho_hat))`` add
+        up to at most B is skipped: every cell whose bound is below ``B / C``, then,
+        among the rest, the smallest bounds while the running total stays below B.
+        The interval width is then at most ``log1p(B) / beta < tol``. Returns
+        ``(q, rows, log_skipped)``: the (query, row) pairs sorted by query and, per
+        query, the log of the bound on the skipped mass ``sum exp(-beta rho_i)``
+        (-inf when nothing was skipped).
         """
         K, C = len(P), self.n_cells
         L = self.lower_bounds(P)
         c1, rho_hat = self._rho_hat(P, L)
-        thr = math.log(math.expm1(beta * tolerance)) - math.log(max(C, 1))
+        log_b = math.log(budget_share * math.expm1(beta * tolerance))
+        thr = log_b - math.log(max(C, 1))
         finite = np.isfinite(rho_hat)
         rh = np.where(finite, rho_hat, 0.0)
-        a = self.log_count[None] - beta * (L - rh[:, None])
+        a = L
+        a *= -beta                        # L is a fresh array: reuse it
+        a += (beta * rh)[:, None]
+        a += self.log_count[None]
         mask = a > thr
         mask[np.arange(K), c1] = True
-        mask[~finite] = True          # no usable reference: evaluate everything
-        skipped = np.where(mask, -np.inf, a)
-        amax = skipped.max(axis=1) if C else np.full(K, -np.inf)
-        with np.errstate(invalid='ignore', over='ignore'):
-            ok = np.isfinite(amax)
-            tot = np.exp(skipped - np.where(ok, amax, 0.0)[:, None]).sum(axis=1)
-            log_skipped = np.where(ok, amax + np.log(np.where(ok, tot, 1.0)) - beta * rh, -np.inf)
-        qk, ck = np.nonzero(mask)
-        q, rows = self.expand(qk, ck)
+        mask[~finite] = True              # no usable reference: evaluate everything
+        # skipped mass of the cheap rule, relative to B (each term <= 1 / C)
+        ea = np.exp(np.minimum(a, thr) - log_b)
+        ea[mask] = 0.0
+        skipped = ea.sum(axis=1)
+        # greedy second pass over candidates that could still be skipped
+        qk, ck = np.nonzero(mask & (a <= log_b))
+        if len(qk):
+            av = a[qk, ck]
+            keepc1 = ck != c1[qk]
+            qk, ck, av = qk[keepc1], ck[keepc1], av[keepc1]
+            o = np.lexsort((av, qk))
+            qk, ck, av = qk[o], ck[o], av[o]
+            val = np.exp(av - log_b)
+            cs = np.cumsum(val)
+            first = np.searchsorted(qk, qk, 'left')
+            seg_cs = cs - (cs[first] - val[first]) + skipped[qk]
+            drop = seg_cs <= 1.0
+            mask[qk[drop], ck[drop]] = False
+            skipped += np.bincount(qk[drop], weights=val[drop], minlength=K)
+        with np.errstate(divide='ignore'):
+            log_skipped = np.where(finite & (skipped > 0), np.log(skipped) + log_b - beta * rh,
+                                   -np.inf)
+        qs, cs_ = np.nonzero(mask)
+        q, rows = self.expand(qs, cs_)
         return q, rows, log_skipped
 
     def select_min(self, P: np.ndarray):
@@ -315,8 +345,8 @@ class CellIndex:
         if (st.n - self.n_main + k) > 0.25 * max(self.n_main, 1):
             alive = self.rows_alive()
             rad = st.rad[alive]
-            self._build(np.concatenate([st.means[alive], means]),
-                        np.concatenate([st.s6[alive], s6]),
+            self._build(np.concatenate([st.means[:, alive].T, means]),
+                        np.concatenate([st.s6[:, alive].T, s6]),
                         np.concatenate([st.kappa[alive], kappa]),
                         np.concatenate([(rad - self.robot_radius) / self.c_eps, smax]),
                         np.concatenate([st.src[alive], src]), n_src)
@@ -330,13 +360,13 @@ class CellIndex:
         st.reserve(n0 + k)
         st.n = n0 + k
         sl = slice(n0, n0 + k)
-        st.means[sl], st.s6[sl], st.kappa[sl] = means, s6, kappa
+        st.means[:, sl], st.s6[:, sl], st.kappa[sl] = means.T, np.asarray(s6).T, kappa
         st.rad[sl], st.logw[sl], st.src[sl], st.cell[sl] = rad, 0.0, src, cells
         d0 = self.n_main
         order = np.argsort(st.cell[d0:], kind='stable')
         for name, _, _ in _Store.FIELDS:
             arr = getattr(st, name)
-            arr[d0:] = arr[d0:][order]
+            arr[..., d0:] = arr[..., d0:][..., order]
         dcell = st.cell[d0:]
         ids = np.arange(self.n_cells)
         self.delta_start = d0 + np.searchsorted(dcell, ids, 'left')
@@ -353,7 +383,8 @@ class CellIndex:
         st = self.store
         rad = self.c_eps * np.asarray(smax, float) + self.robot_radius
         was = np.isfinite(st.logw[slots])
-        st.means[slots], st.s6[slots], st.kappa[slots], st.rad[slots] = means, s6, kappa, rad
+        st.means[:, slots], st.s6[:, slots] = np.asarray(means).T, np.asarray(s6).T
+        st.kappa[slots], st.rad[slots] = kappa, rad
         st.logw[slots] = np.where(alive, 0.0, -np.inf)
         self._widen(st.cell[slots], np.asarray(means, float), rad, np.asarray(kappa, float))
         self.n_alive += int(np.sum(alive)) - int(np.sum(was))
