@@ -62,69 +62,70 @@ def _tensors(gmap_or_tensors, device, dtype):
     return map_tensors(gmap_or_tensors, device, dtype), n
 
 
-def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg):
-    """Per-pair 3x3 information contributions (P, 3, 3) of one band, camera-frame gradients
-    rotated into the world frame."""
+def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
+    """Per-pair 3x3 information contributions (P, 3, 3) of one band, in the camera frame.
+
+    ``per_k`` is the (K, 15) packed per-Gaussian data: colour, camera-frame mean, camera
+    covariance (6 unique entries), gathered once per pair."""
     fx, fy = camera.fx, camera.fy
     S = bp.seg_pix.shape[0]
-    first = torch.ones_like(bp.pix, dtype=torch.bool)
-    first[1:] = bp.seg[1:] != bp.seg[:-1]
-    k, seg, a, T, w = bp.k, bp.seg, bp.alpha, bp.T, bp.w
-    c = proj.colors[k]
-    pc = proj.pc[k]
-    z = pc[:, 2]
+    k, seg, first, a, T, w = bp.k, bp.seg, bp.first, bp.alpha, bp.T, bp.w
+    G = torch.index_select(per_k, 0, k)
+    c = G[:, 0:3]
+    x, y, z = G[:, 3], G[:, 4], G[:, 5]
+    s00, s01, s02, s11, s12, s22 = G[:, 6:12].unbind(1)
+    cn = torch.index_select(proj.conic, 0, k)
     inv1ma = 1.0 / (1.0 - a)
 
     # composite sums per pixel and the suffix behind each pair (exclusive of it)
     A = segment_sum(w, seg, S)
-    Cw = segment_sum(w[:, None] * c, seg, S)
-    Uz = segment_sum(w * z, seg, S)
-    S1 = A[seg] - segment_cumsum(w, seg, first)
-    Sc = Cw[seg] - segment_cumsum(w[:, None] * c, seg, first)
-    Sz = Uz[seg] - segment_cumsum(w * z, seg, first)
+    Apix = A[seg]
+    S1 = Apix - segment_cumsum(w, seg, first)
 
-    # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p), Q = (J Sigma_c J^T + b I)^-1
-    cn = proj.conic[k]
+    # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p),
+    # Q = (J Sigma_c J^T + b I)^-1 with J the pinhole Jacobian at p
     dx, dy = bp.d[:, 0], bp.d[:, 1]
     v0 = cn[:, 0] * dx + cn[:, 1] * dy                   # v = Q d
     v1 = cn[:, 1] * dx + cn[:, 2] * dy
-    x, y = pc[:, 0], pc[:, 1]
     iz = 1.0 / z
-    zero = torch.zeros_like(z)
-    J = torch.stack([fx * iz, zero, -fx * x * iz * iz, zero, fy * iz, -fy * y * iz * iz],
-                    dim=1).view(-1, 2, 3)
-    v = torch.stack([v0, v1], dim=1)
-    g = (proj.cov_cam[k] @ (J.transpose(1, 2) @ v[:, :, None])).squeeze(2)  # Sigma_c J^T v
-    Jtv = (J.transpose(1, 2) @ v[:, :, None]).squeeze(2)                     # dm2d/dp ^T v
-    iz2, iz3 = iz * iz, iz * iz * iz
-    vdJg = torch.stack([
-        -v0 * fx * iz2 * g[:, 2],
-        -v1 * fy * iz2 * g[:, 2],
-        v0 * (-fx * iz2 * g[:, 0] + 2 * fx * x * iz3 * g[:, 2])
-        + v1 * (-fy * iz2 * g[:, 1] + 2 * fy * y * iz3 * g[:, 2])], dim=1)
-    dq = -2.0 * Jtv - 2.0 * vdJg
-    dalpha = (-0.5 * a * bp.unclamped.to(a.dtype))[:, None] * dq        # (P, 3)
+    iz2 = iz * iz
+    # J^T v (also d m2d/dp ^T v)
+    t0 = fx * iz * v0
+    t1 = fy * iz * v1
+    t2 = -(fx * x * v0 + fy * y * v1) * iz2
+    # g = Sigma_c J^T v
+    g0 = s00 * t0 + s01 * t1 + s02 * t2
+    g1 = s01 * t0 + s11 * t1 + s12 * t2
+    g2 = s02 * t0 + s12 * t1 + s22 * t2
+    # v^T (dJ/dp_k) g for k = x, y, z
+    u0 = -v0 * fx * iz2 * g2
+    u1 = -v1 * fy * iz2 * g2
+    u2 = (v0 * fx * (2 * x * iz * g2 - g0) + v1 * fy * (2 * y * iz * g2 - g1)) * iz2
+    scale = a * bp.unclamped.to(a.dtype)                  # d alpha/dq = -alpha/2, dq = -2(Jtv + u)
+    dalpha = torch.stack([t0 + u0, t1 + u1, t2 + u2], dim=1) * scale[:, None]   # (P, 3)
 
-    Rt = proj.R.T
     H = torch.zeros(k.shape[0], 3, 3, dtype=a.dtype, device=a.device)
     if noise.use_color:
+        # every channel's gradient is (dC_c/d alpha) d alpha / dp: one rank-1 term
+        Cw = segment_sum(w[:, None] * c, seg, S)
+        Sc = Cw[seg] - segment_cumsum(w[:, None] * c, seg, first)
         dC_da = T[:, None] * (c - bg) - (Sc - bg * S1[:, None]) * inv1ma[:, None]  # (P, 3)
-        gC = dC_da[:, :, None] * dalpha[:, None, :]                              # (P, 3ch, 3)
-        gC = gC @ Rt                                                              # world frame
-        H = H + gC.transpose(1, 2) @ gC / noise.color_sigma ** 2
+        sc = (dC_da * dC_da).sum(1) / noise.color_sigma ** 2
+        H = H + sc[:, None, None] * (dalpha[:, :, None] * dalpha[:, None, :])
     if noise.use_depth:
+        Uz = segment_sum(w * z, seg, S)
+        Sz = Uz[seg] - segment_cumsum(w * z, seg, first)
         dA_da = T - S1 * inv1ma
         dU_da = T * z - Sz * inv1ma
-        Apix = A[seg]
         ok = Apix >= max(noise.depth_alpha_min, 1e-10)
         Asafe = torch.where(ok, Apix, torch.ones_like(Apix))
         D = Uz[seg] / Asafe
         dD_da = (dU_da - D * dA_da) / Asafe
         gD = dD_da[:, None] * dalpha
-        gD = gD + torch.stack([zero, zero, w / Asafe], dim=1)                    # direct z_i term
-        gD = (gD @ Rt) * ok.to(a.dtype)[:, None]
+        gD = gD + torch.stack([torch.zeros_like(z), torch.zeros_like(z), w / Asafe], dim=1)
         sig = noise.depth_sigma(D)
-        H = H + (gD[:, :, None] * gD[:, None, :]) / (sig * sig)[:, None, None]
+        wd = ok.to(a.dtype) / (sig * sig)
+        H = H + wd[:, None, None] * (gD[:, :, None] * gD[:, None, :])
     return H
 
 
@@ -148,12 +149,15 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     with ctx:
         proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
                        camera, cam_to_world, near, far, **kw)
+        cc = proj.cov_cam
+        per_k = torch.cat([proj.colors, proj.pc, cc[:, 0, 0:3], cc[:, 1, 1:3], cc[:, 2, 2:3]], dim=1)
         Hk = torch.zeros(proj.ids.shape[0], 3, 3, dtype=dt, device=dev)
         for r0, r1 in row_bands(proj, max_pairs):
             bp = band_pairs(proj, r0, r1)
             if bp is None:
                 continue
-            Hk = Hk.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg))
+            Hk = Hk.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg, per_k))
+        Hk = proj.R @ Hk @ proj.R.T          # camera frame -> world: d/dmu = (d/dp_cam) R^T
         H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
         H = 0.5 * (H + H.transpose(1, 2))
         if ids is not None:

@@ -189,9 +189,14 @@ def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, ca
 # ---------------------------------------------------------------------------
 # rasterisation in bands of rows
 # ---------------------------------------------------------------------------
+def _key_limit(width: int) -> int:
+    """Rows per band such that band-local pixel keys fit int16 (radix sort, ~5x faster)."""
+    return max(1, 32767 // width)
+
+
 def row_bands(proj: Projected, max_pairs: int) -> List[tuple]:
     """Split the image rows into bands whose (pixel, Gaussian) box pairs stay near max_pairs."""
-    H = proj.camera.height
+    H, W = proj.camera.height, proj.camera.width
     box = proj.box
     if box.shape[0] == 0:
         return []
@@ -200,9 +205,10 @@ def row_bands(proj: Projected, max_pairs: int) -> List[tuple]:
     diff.index_add_(0, box[:, 2], wdt)
     diff.index_add_(0, box[:, 3] + 1, -wdt)
     per_row = torch.cumsum(diff[:H], 0).cpu().numpy()
+    max_rows = _key_limit(W) if W <= 32767 else H
     bands, start, acc = [], 0, 0
     for r in range(H):
-        if acc > 0 and acc + per_row[r] > max_pairs:
+        if r > start and (acc + per_row[r] > max_pairs or r - start >= max_rows):
             bands.append((start, r))
             start, acc = r, 0
         acc += int(per_row[r])
@@ -216,6 +222,7 @@ class BandPairs:
     k: torch.Tensor          # (P,) depth rank of the Gaussian (index into Projected)
     pix: torch.Tensor        # (P,) flat pixel index in the full image
     seg: torch.Tensor        # (P,) 0..S-1 segment (= pixel) id within the band
+    first: torch.Tensor      # (P,) bool: first pair of its pixel
     seg_pix: torch.Tensor    # (S,) flat pixel index of each segment
     d: torch.Tensor          # (P, 2) pixel minus projected mean
     alpha: torch.Tensor      # (P,) clamped alpha
@@ -231,48 +238,62 @@ def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, first: torch.Tensor) -> t
     return (cs - base[seg]).to(x.dtype)
 
 
+def _alpha(m2c: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
+    """d and raw alpha from gathered (P, 6) rows [mean2d, conic, opacity]."""
+    dx = px.to(m2c.dtype) - m2c[:, 0]
+    dy = py.to(m2c.dtype) - m2c[:, 1]
+    q = m2c[:, 2] * dx * dx + 2.0 * m2c[:, 3] * dx * dy + m2c[:, 4] * dy * dy
+    return dx, dy, m2c[:, 5] * torch.exp(-0.5 * q)
+
+
 def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
     W = proj.camera.width
     box = proj.box
     dev = box.device
+    packed = torch.cat([proj.mean2d, proj.conic, proj.opacity[:, None]], dim=1)  # (K, 6)
     with torch.no_grad():
         sel = torch.nonzero((box[:, 2] < r1) & (box[:, 3] >= r0)).squeeze(1)
         if sel.numel() == 0:
             return None
-        bx0, bx1 = box[sel, 0], box[sel, 1]
+        bx0 = box[sel, 0]
         by0, by1 = box[sel, 2].clamp(min=r0), box[sel, 3].clamp(max=r1 - 1)
-        bw = bx1 - bx0 + 1
+        bw = box[sel, 1] - bx0 + 1
         cnt = bw * (by1 - by0 + 1)
         total = int(cnt.sum())
-        rep = torch.repeat_interleave(torch.arange(sel.numel(), device=dev), cnt)
-        off = torch.arange(total, device=dev) - torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
+        rep = torch.repeat_interleave(torch.arange(sel.numel(), device=dev), cnt, output_size=total)
+        off = torch.arange(total, device=dev) - torch.repeat_interleave(
+            torch.cumsum(cnt, 0) - cnt, cnt, output_size=total)
+        bwr = bw[rep]
+        px = bx0[rep] + off % bwr
+        py = by0[rep] + torch.div(off, bwr, rounding_mode='floor')
         k = sel[rep]
-        px = bx0[rep] + off % bw[rep]
-        py = by0[rep] + torch.div(off, bw[rep], rounding_mode='floor')
-        del rep, off
-    dtype = proj.mean2d.dtype
-    d = torch.stack([px.to(dtype), py.to(dtype)], dim=1) - proj.mean2d[k]
-    cn = proj.conic[k]
-    q = cn[:, 0] * d[:, 0] ** 2 + 2.0 * cn[:, 1] * d[:, 0] * d[:, 1] + cn[:, 2] * d[:, 1] ** 2
-    raw = proj.opacity[k] * torch.exp(-0.5 * q)
-    with torch.no_grad():
+        del rep, off, bwr
+        dx, dy, raw = _alpha(torch.index_select(packed.detach(), 0, k), px, py)
         keep = torch.nonzero(raw >= ALPHA_MIN).squeeze(1)
         if keep.numel() == 0:
             return None
-        pix = py[keep] * W + px[keep]
+        local = (py[keep] - r0) * W + px[keep]
+        if W <= 32767:
+            local = local.to(torch.int16 if (r1 - r0) * W <= 32767 else torch.int32)
         # pairs were generated in depth order, so a stable sort by pixel keeps it per pixel
-        pix, order = torch.sort(pix, stable=True)
-        keep = keep[order]
+        local, order = torch.sort(local, stable=True)
+        fin = keep[order]
+        pix = local.long() + r0 * W
         first = torch.ones_like(pix, dtype=torch.bool)
         first[1:] = pix[1:] != pix[:-1]
-        seg = torch.cumsum(first.long(), 0) - 1
+        seg = torch.cumsum(first, 0) - 1
         seg_pix = pix[first]
-    k, d, raw = k[keep], d[keep], raw[keep]
+        k = k[fin]
+    if torch.is_grad_enabled() and packed.requires_grad:  # recompute on the kept pairs, in the graph
+        dx, dy, raw = _alpha(torch.index_select(packed, 0, k), px[fin], py[fin])
+    else:
+        dx, dy, raw = dx[fin], dy[fin], raw[fin]
     unclamped = raw < ALPHA_MAX
     alpha = raw.clamp(max=ALPHA_MAX)
     l = torch.log1p(-alpha)
     T = torch.exp(segment_cumsum(l, seg, first) - l)
-    return BandPairs(k, pix, seg, seg_pix, d, alpha, unclamped, T, T * alpha)
+    return BandPairs(k, pix, seg, first, seg_pix, torch.stack([dx, dy], dim=1), alpha, unclamped,
+                     T, T * alpha)
 
 
 def segment_sum(x: torch.Tensor, seg: torch.Tensor, n: int) -> torch.Tensor:
@@ -305,14 +326,16 @@ def render(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam
     vis = torch.zeros(proj.ids.shape[0], dtype=dtype, device=device)
     num_pairs = 0
     pair_lists = []
+    cz_all = torch.cat([proj.colors, proj.pc[:, 2:3]], dim=1)  # (K, 4) colour and depth
     for r0, r1 in row_bands(proj, max_pairs):
         bp = band_pairs(proj, r0, r1)
         if bp is None:
             continue
         num_pairs += bp.k.shape[0]
         A = A.index_add(0, bp.pix, bp.w)
-        Cw = Cw.index_add(0, bp.pix, bp.w[:, None] * proj.colors[bp.k])
-        Uz = Uz.index_add(0, bp.pix, bp.w * proj.pc[bp.k, 2])
+        cz = torch.index_select(cz_all, 0, bp.k)
+        Cw = Cw.index_add(0, bp.pix, bp.w[:, None] * cz[:, :3])
+        Uz = Uz.index_add(0, bp.pix, bp.w * cz[:, 3])
         vis = vis.index_add(0, bp.k, bp.w)
         if return_pairs:
             pair_lists.append((proj.ids[bp.k], bp.pix, bp.w.detach()))
