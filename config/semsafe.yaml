@@ -18,6 +18,7 @@ gaussian_mapper:
     max_depth: 6.0
     max_gaussians: 500000
     information: true
+    information_every: 10
     prior_map: ''
     save_path: gaussian_map.ply
 

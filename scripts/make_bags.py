@@ -12,6 +12,7 @@ the bag carries
   /camera/camera_info       sensor_msgs/CameraInfo (PrimeSense intrinsics, scaled)
                             -- every ``--stride``-th frame (default 3: 10 Hz)
   /odom                     nav_msgs/Odometry at 30 Hz from every pose
+  /goal_pose                geometry_msgs/PoseStamped, latched: the trajectory's end
 The poses are camera-to-world in the optical frame; the bag's odometry is the
 pose of ``base_link`` (x forward, z up) with the camera at the base origin,
 the optical rotation being the mapper's default ``camera_extrinsic``. The
@@ -104,10 +105,15 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
             cv.array_to_image(depth_s, '16UC1', stamp, 'camera_optical'))
         add('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', t_ns,
             cv.make_camera_info(model, stamp, 'camera_optical'))
+    # The scenario's goal: where the recorded trajectory ends (latched, like RViz's goal tool).
+    end = T[n - 1]
+    add('/goal_pose', 'geometry_msgs/msg/PoseStamped', T0_NS,
+        cv.make_pose_stamped(end[0, 3], end[1, 3], end[2, 3], float(yaw[n - 1]),
+                             cv.ns_to_stamp(T0_NS), 'map'))
     msgs.sort(key=lambda m: m.log_time_ns)
     if out.exists():
         out.unlink()
-    write_bag(out, msgs)
+    write_bag(out, msgs, latched=['/goal_pose'])
     return out
 
 

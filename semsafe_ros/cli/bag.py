@@ -7,7 +7,7 @@ def add_parser(sub):
                        description='Play a bag by publishing its recorded CDR bytes paced by '
                                    'the recorded times, or record topics into an MCAP bag '
                                    '(zstd chunks). Foxglove and `ros2 bag` open the same files.')
-    bsub = p.add_subparsers(dest='bag_command', metavar='<play|record|info>')
+    bsub = p.add_subparsers(dest='bag_command', metavar='<play|record|info|summary>')
 
     pp = bsub.add_parser('play', help='publish a bag')
     pp.add_argument('bag', help='a .mcap file or a rosbag2 directory')
@@ -35,6 +35,11 @@ def add_parser(sub):
     pi.add_argument('bag')
     pi.add_argument('--json', action='store_true')
     pi.set_defaults(func=run_info)
+    ps = bsub.add_parser('summary', help='summarise a recorded run of the node graph')
+    ps.add_argument('bag', help='the outputs MCAP that scripts/replay.sh records')
+    ps.add_argument('--json', action='store_true')
+    ps.add_argument('--out', default=None, help='also write the JSON summary here')
+    ps.set_defaults(func=run_summary)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
     return p
 
@@ -135,3 +140,15 @@ def run_info(args):
         print(f'  {t:<32} {i.msgtype:<40} {i.count:>6}' + ('  latched' if i.latched else ''))
     return 0
 
+
+
+def run_summary(args):
+    import json
+
+    from ..ros.summary import format_summary, summarize
+    s = summarize(args.bag)
+    if args.out:
+        with open(args.out, 'w') as f:
+            json.dump(s, f, indent=2)
+    print(json.dumps(s) if args.json else format_summary(s))
+    return 0

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import queue
 import shutil
 import tempfile
 import threading
@@ -297,15 +298,36 @@ class BagPlayer:
                 bag_now = bag_t0 + int((time.monotonic() - wall_t0) * self.rate * 1e9)
                 self._publish_clock(bag_now)
 
+    def _prefetch(self, q, done):
+        # Chunk decompression (tens of ms for image chunks) happens here, not between sends.
+        try:
+            for m in iter_bag(self.path, self.topics):
+                while not self._stop.is_set():
+                    try:
+                        q.put(m, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    break
+        except Exception as e:  # surfaced by play()
+            done.append(e)
+        finally:
+            q.put(None)
+
     def play(self) -> PlayStats:
         t_start = time.monotonic()
         while not self._stop.is_set():
-            wall_t0, bag_t0 = time.monotonic(), None
-            for m in iter_bag(self.path, self.topics):
-                if self._stop.is_set():
+            q, err = queue.Queue(maxsize=256), []
+            reader = threading.Thread(target=self._prefetch, args=(q, err), daemon=True)
+            reader.start()
+            wall_t0, bag_t0 = None, None
+            while not self._stop.is_set():
+                m = q.get()
+                if m is None:
                     break
                 if bag_t0 is None:
-                    bag_t0 = m.log_time_ns
+                    wall_t0, bag_t0 = time.monotonic(), m.log_time_ns
                 target = wall_t0 + (m.log_time_ns - bag_t0) * 1e-9 / self.rate
                 self._sleep_until(target, bag_t0, wall_t0)
                 if self._stop.is_set():
@@ -315,6 +337,9 @@ class BagPlayer:
                 self._pubs[m.topic].publish(m.data)
                 self.stats.published += 1
                 self.stats.per_topic[m.topic] = self.stats.per_topic.get(m.topic, 0) + 1
+            reader.join(timeout=1.0)
+            if err:
+                raise ValueError(f'reading {self.path} failed: {err[0]}')
             self.stats.loops += 1
             if not self.loop:
                 break

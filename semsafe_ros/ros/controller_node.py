@@ -268,10 +268,11 @@ class CbfControllerNode(Node):
             self.diag.status(Diagnostics.OK, 'ok')
 
     def publish_stop(self, why: str, res=None):
-        if why != self.stopped_reason:
+        kind = why.split('(')[0]  # the reason without the ages, so the log line is not repeated
+        if self.stopped_reason is None or kind != self.stopped_reason.split('(')[0]:
             self.get_logger().warning(f'STOP: {why}')
             self.diag.count('stops')
-            self.stopped_reason = why
+        self.stopped_reason = why
         self.publish_command(0.0, 0.0, self.dyn.a_brake, res, 0.0, stop=True)
 
 

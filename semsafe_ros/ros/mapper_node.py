@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -35,7 +36,7 @@ from .common import (MAP_QOS, SENSOR_QOS, Diagnostics, LatencyStats, OPTICAL_EXT
 from .node_main import run_node
 
 # Odometry messages further apart than this are not interpolated between [s].
-ODOM_MAX_GAP = 0.2
+ODOM_MAX_GAP = 0.5
 
 
 class GaussianMapperNode(Node):
@@ -68,6 +69,9 @@ class GaussianMapperNode(Node):
                                      100_000_000)
         P['information'] = declare(self, 'information', True, 'accumulate the position '
                                    'information H_i of every Gaussian')
+        P['information_every'] = declare(self, 'information_every', 10, 'accumulate H_i on '
+                                         'every k-th fused frame (it costs ~50x a fusion step '
+                                         'on a laptop CPU)', 1, 10000)
         P['prior_map'] = declare(self, 'prior_map', '', 'PLY to start from ("" = empty)')
         P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
                                  'writes the PLY')
@@ -90,6 +94,7 @@ class GaussianMapperNode(Node):
         self.odom_t, self.odom_T = [], []          # sorted by stamp
         self.dirty = bool(P['prior_map'])
         self.last_fused_stamp = -math.inf
+        self.fused = 0
         self.log = Throttle(self.get_logger())
         self.diag = Diagnostics(self)
         self.rate = RateMeter()
@@ -99,7 +104,9 @@ class GaussianMapperNode(Node):
         self.create_subscription(Image, 'camera/color/image_raw', self.on_rgb, SENSOR_QOS)
         self.create_subscription(Image, 'camera/depth/image_raw', self.on_depth, SENSOR_QOS)
         self.create_subscription(CameraInfo, 'camera/camera_info', self.on_info, SENSOR_QOS)
-        self.create_subscription(Odometry, 'odom', self.on_odom, SENSOR_QOS)
+        # Deep best-effort queue: odometry must survive a long fusion step for the matching.
+        self.create_subscription(Odometry, 'odom', self.on_odom,
+                                 QoSProfile(depth=300, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.create_service(Trigger, '~/save_map', self.on_save)
         self.create_timer(1.0 / P['publish_rate_hz'], self.publish_map)
         self.create_timer(0.1, self.process)  # frames waiting for odometry
@@ -214,6 +221,8 @@ class GaussianMapperNode(Node):
             self.log('info', 'order', f'frame at {t:.3f} s arrived after a newer one; fused '
                      'by its own stamp')
         t0 = time.perf_counter()
+        self.fusion.params.information = self._p['information'] and \
+            (self.fused + 1) % self._p['information_every'] == 0
         try:
             st = self.fusion.integrate(rgb, depth, self.camera, T_base @ self.base_T_cam)
         except ValueError as e:
@@ -221,6 +230,7 @@ class GaussianMapperNode(Node):
             self.log('error', 'fusion', f'frame at {t:.3f} s not fused: {e}')
             return
         self.last_fused_stamp = max(self.last_fused_stamp, t)
+        self.fused += 1
         self.dirty = True
         ms = 1e3 * (time.perf_counter() - t0)
         self.lat.add(ms)
@@ -231,6 +241,8 @@ class GaussianMapperNode(Node):
         self.diag.set('map_gaussians', st.gaussians)
         self.diag.set('invalid_depth_fraction', bad)
         self.diag.status(Diagnostics.OK, 'mapping')
+        if self.diag.counters.get('maps_published', 0) == 0:
+            self.publish_map()  # the first map goes out at once: everyone downstream waits for it
 
     # ------------------------------------------------------------------ output
     def publish_map(self):

@@ -15,6 +15,7 @@ def run_node(node_cls, args=None) -> int:
     # SIGTERM (kill, bringup scripts) shuts down like Ctrl-C instead of dying mid-callback.
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = None
+    executor = None
     try:
         node = node_cls()
         # Nodes that decode big maps beside a fast loop ask for threads (callback groups).
@@ -33,6 +34,8 @@ def run_node(node_cls, args=None) -> int:
         rclpy.try_shutdown()
         return 1
     finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)  # let in-flight callbacks finish first
         if node is not None:
             if node.context.ok():
                 node.get_logger().info('shutting down')
