@@ -37,7 +37,7 @@ from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty
 from .avar import SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
 
-DERIV_WEIGHT_FLOOR = 1e-30
+DERIV_WEIGHT_FLOOR = 1e-14
 _I6 = np.array([a for a, _ in SYM6])
 _J6 = np.array([b for _, b in SYM6])
 
@@ -337,6 +337,7 @@ class SafetyBarrier:
         chunk = max(1, int(2_000_000 // max(self.index.n_cells, 1)))
         for k0 in range(0, K, chunk):
             Pk = P[k0:k0 + chunk]
-            q, rows = self.index.select_min(Pk)
+            q, rows, rho_hat = self.index.select_min(Pk)
+            out[k0:k0 + len(Pk)] = rho_hat
             np.minimum.at(out, q + k0, self._rho_rows(Pk, q, rows))
         return out

@@ -36,10 +36,46 @@ _OFF = 1 << 20          # per-axis offset so cell keys of grown maps stay non-ne
 _BITS = 21
 
 
-def _cell_keys(means: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
+BLOCK = 4               # cells per block edge (the coarse level of the two-level index)
+
+
+def _cell_ijk(means: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
     ijk = np.floor((means - origin) / cell).astype(np.int64) + _OFF
     np.clip(ijk, 0, (1 << _BITS) - 1, out=ijk)
+    return ijk
+
+
+def _pack(ijk: np.ndarray) -> np.ndarray:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def _cell_keys(means: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
+    return _pack(_cell_ijk(means, origin, cell))
+
+
+def _expand_ranges(owner: np.ndarray, start: np.ndarray, end: np.ndarray):
+    """Concatenate the integer ranges [start_j, end_j): returns (owner per item, items)."""
+    lens = end - start
+    tot = int(lens.sum())
+    offs = np.cumsum(lens) - lens
+    items = np.arange(tot, dtype=np.int64) + np.repeat(start - offs, lens)
+    return np.repeat(owner, lens), items
+
+
+def _box_bound(P, lo, hi, lo_in, hi_in, rmax, kmin, kmax, uniform, kconst):
+    """Lower bound on rho of every member: P (..., 3) against boxes (..., 3), broadcasting."""
+    d = np.maximum(lo_in - P, P - hi_in)
+    np.maximum(d, 0.0, out=d)
+    x_in = np.sqrt(np.einsum('...j,...j->...', d, d))
+    d = np.maximum(lo - P, P - hi)
+    np.maximum(d, 0.0, out=d)
+    X = np.sqrt(np.einsum('...j,...j->...', d, d))
+    X -= rmax
+    np.maximum(X, np.where(x_in > 0.0, x_in, -np.inf), out=X)
+    if uniform:
+        X *= kconst
+        return X
+    return np.where(X >= 0.0, kmin * X, kmax * X)
 
 
 def choose_cell_size(means: np.ndarray, target: float = 48.0) -> float:
@@ -118,12 +154,15 @@ class CellIndex:
         n = len(means)
         self.cell = float(self._fixed_cell) if self._fixed_cell else choose_cell_size(means)
         self.origin = means.min(axis=0) if n else np.zeros(3)
-        keys = _cell_keys(means, self.origin, self.cell)
-        order = np.argsort(keys, kind='stable')
-        keys = keys[order]
-        ukeys, starts = np.unique(keys, return_index=True)
-        C = len(ukeys)
-        cell_of = np.repeat(np.arange(C), np.diff(np.append(starts, n)))
+        ijk = _cell_ijk(means, self.origin, self.cell)
+        ckeys, bkeys = _pack(ijk), _pack(ijk // BLOCK)
+        order = np.lexsort((ckeys, bkeys))        # by block, then cell: blocks own cell ranges
+        ckeys, bkeys = ckeys[order], bkeys[order]
+        new = np.ones(n, bool)
+        new[1:] = ckeys[1:] != ckeys[:-1]
+        starts = np.nonzero(new)[0]
+        C = len(starts)
+        cell_of = np.cumsum(new) - 1
         st = _Store(int(n * 1.3) + 16)
         st.n = n
         means = means[order]
@@ -138,25 +177,46 @@ class CellIndex:
         st.cell[:] = cell_of
         self.store = st
         self.n_main = n
-        self.keys = ukeys                      # sorted: cell id == position in keys for a fresh build
-        self.key_cell = np.arange(C, dtype=np.int64)
+        ukeys = ckeys[starts]
+        ko = np.argsort(ukeys)
+        self.keys, self.key_cell = ukeys[ko], ko.astype(np.int64)
         self.main_start = starts.astype(np.int64)
         self.main_end = np.append(starts[1:], n).astype(np.int64)
         self.delta_start = np.zeros(C, np.int64)
         self.delta_end = np.zeros(C, np.int64)
         self.count = (self.main_end - self.main_start).astype(np.float64)
         if C:
-            red = lambda fn, a: fn.reduceat(a, starts, axis=0)  # noqa: E731
-            self.lo = red(np.minimum, means)
-            self.hi = red(np.maximum, means)
-            self.lo_in = red(np.minimum, means - rad[:, None])
-            self.hi_in = red(np.maximum, means + rad[:, None])
-            self.rmax = red(np.maximum, rad)
-            self.kmin = red(np.minimum, kappa)
-            self.kmax = red(np.maximum, kappa)
+            red = lambda fn, a, at: fn.reduceat(a, at, axis=0)  # noqa: E731
+            self.lo = red(np.minimum, means, starts)
+            self.hi = red(np.maximum, means, starts)
+            self.lo_in = red(np.minimum, means - rad[:, None], starts)
+            self.hi_in = red(np.maximum, means + rad[:, None], starts)
+            self.rmax = red(np.maximum, rad, starts)
+            self.kmin = red(np.minimum, kappa, starts)
+            self.kmax = red(np.maximum, kappa, starts)
+            cb = bkeys[starts]
+            bnew = np.ones(C, bool)
+            bnew[1:] = cb[1:] != cb[:-1]
+            bst = np.nonzero(bnew)[0]
+            self.block_cell_start = bst.astype(np.int64)
+            self.block_cell_end = np.append(bst[1:], C).astype(np.int64)
+            self.cell_block = np.cumsum(bnew) - 1
+            self.b_lo = red(np.minimum, self.lo, bst)
+            self.b_hi = red(np.maximum, self.hi, bst)
+            self.b_lo_in = red(np.minimum, self.lo_in, bst)
+            self.b_hi_in = red(np.maximum, self.hi_in, bst)
+            self.b_rmax = red(np.maximum, self.rmax, bst)
+            self.b_kmin = red(np.minimum, self.kmin, bst)
+            self.b_kmax = red(np.maximum, self.kmax, bst)
+            self.b_count = red(np.add, self.count, bst)
         else:
             self.lo = self.hi = self.lo_in = self.hi_in = np.zeros((0, 3))
             self.rmax = self.kmin = self.kmax = np.zeros(0)
+            self.block_cell_start = self.block_cell_end = np.zeros(0, np.int64)
+            self.cell_block = np.zeros(0, np.int64)
+            self.b_lo = self.b_hi = self.b_lo_in = self.b_hi_in = np.zeros((0, 3))
+            self.b_rmax = self.b_kmin = self.b_kmax = self.b_count = np.zeros(0)
+        self.loose = np.zeros(0, np.int64)     # cells created by updates: not in any block
         n_src = int(src.max()) + 1 if (n_src is None and n) else int(n_src or 0)
         self.slot_of = np.full(max(n_src, 0), -1, np.int64)
         self.slot_of[st.src] = np.arange(n)
@@ -165,6 +225,7 @@ class CellIndex:
 
     def _refresh_derived(self):
         self.log_count = np.log(np.maximum(self.count, 1.0))
+        self.b_log_count = np.log(np.maximum(self.b_count, 1.0))
         self.uniform_kappa = bool(len(self.kmin) == 0 or
                                   (self.kmin.min() == self.kmax.max()))
         self.kappa_const = float(self.kmin[0]) if len(self.kmin) else 1.0
@@ -173,24 +234,25 @@ class CellIndex:
     def n_cells(self) -> int:
         return len(self.count)
 
+    @property
+    def n_blocks(self) -> int:
+        return len(self.b_count)
+
     def rows_alive(self) -> np.ndarray:
         return np.isfinite(self.store.logw) if self.n_alive < self.store.n else slice(None)
 
     # ---- bounds and selection ---------------------------------------------
-    def lower_bounds(self, P: np.ndarray) -> np.ndarray:
-        """(K, C) lower bound on the clearance of every Gaussian of each cell."""
-        Pq = P[:, None, :]
-        d = np.maximum(self.lo_in[None] - Pq, Pq - self.hi_in[None])
-        np.maximum(d, 0.0, out=d)
-        X = np.sqrt(np.einsum('kcj,kcj->kc', d, d))
-        ki, ci = np.nonzero(X <= 0.0)
-        if len(ki):
-            p = P[ki]
-            db = np.maximum(np.maximum(self.lo[ci] - p, p - self.hi[ci]), 0.0)
-            X[ki, ci] = np.sqrt(np.einsum('ij,ij->i', db, db)) - self.rmax[ci]
-        if self.uniform_kappa:
-            return X * self.kappa_const
-        return np.where(X >= 0.0, self.kmin[None] * X, self.kmax[None] * X)
+    def cell_bounds(self, P: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Lower bound on the clearance of every Gaussian of cell ``cells[j]`` at ``P[j]``."""
+        return _box_bound(P, self.lo[cells], self.hi[cells], self.lo_in[cells], self.hi_in[cells],
+                          self.rmax[cells], self.kmin[cells], self.kmax[cells],
+                          self.uniform_kappa, self.kappa_const)
+
+    def block_bounds(self, P: np.ndarray) -> np.ndarray:
+        """(K, B) lower bound on the clearance of every Gaussian of each block."""
+        return _box_bound(P[:, None, :], self.b_lo[None], self.b_hi[None], self.b_lo_in[None],
+                          self.b_hi_in[None], self.b_rmax[None], self.b_kmin[None],
+                          self.b_kmax[None], self.uniform_kappa, self.kappa_const)
 
     def expand(self, qids: np.ndarray, cells: np.ndarray):
         """Store rows of the given (query, cell) pairs: returns (q, rows), sorted by query."""
@@ -200,11 +262,7 @@ class CellIndex:
         if len(qids) and qids[-1] != qids[0]:
             o = np.argsort(qq, kind='stable')
             st, en, qq = st[o], en[o], qq[o]
-        lens = en - st
-        tot = int(lens.sum())
-        offs = np.cumsum(lens) - lens
-        rows = np.arange(tot, dtype=np.int64) + np.repeat(st - offs, lens)
-        return np.repeat(qq, lens), rows
+        return _expand_ranges(qq, st, en)
 
     def rho_of(self, P, q, rows, order=0):
         st = self.store
@@ -212,78 +270,111 @@ class CellIndex:
         return clearance_terms(r, st.s6[:, rows], st.kappa[rows], self.c_eps,
                                self.robot_radius, order)
 
-    def _rho_hat(self, P, L):
-        """An upper bound on min_i rho_i per query: the exact minimum over its most promising cell."""
-        K = len(P)
-        c1 = np.argmin(L, axis=1)
-        q1, rows1 = self.expand(np.arange(K), c1)
-        rho1 = self.rho_of(P, q1, rows1) - self.store.logw[rows1]
+    def _candidates(self, P, beta, log_b, min_only=False):
+        """Stage 1 (blocks): rho_hat per query, the (query, cell) pairs of the blocks that are
+        not skipped (plus loose cells), and the skipped block mass relative to exp(-beta rho_hat)."""
+        K, B = len(P), self.n_blocks
+        Lb = self.block_bounds(P) if B else np.zeros((K, 0))
+        if B:
+            b1 = np.argmin(Lb, axis=1)
+            # rho_hat: exact minimum over the best block's Gaussians (an upper bound on min rho)
+            c_lo, c_hi = self.block_cell_start[b1], self.block_cell_end[b1]
+            qc, cells1 = _expand_ranges(np.arange(K), c_lo, c_hi)
+        else:
+            qc, cells1 = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if len(self.loose):
+            ql = np.repeat(np.arange(K), len(self.loose))
+            qc = np.concatenate([qc, ql])
+            cells1 = np.concatenate([cells1, np.tile(self.loose, K)])
+            o = np.argsort(qc, kind='stable')
+            qc, cells1 = qc[o], cells1[o]
+        q1, rows1 = self.expand(qc, cells1)
         rho_hat = np.full(K, np.inf)
-        np.minimum.at(rho_hat, q1, rho1)
-        return c1, rho_hat
-
-    def select(self, P: np.ndarray, beta: float, tolerance: float, budget_share: float = 0.5):
-        """Cells to evaluate for each query so the skipped mass is certified negligible.
-
-        With ``rho_hat`` an upper bound on min_i rho_i (so the evaluated mass is at
-        least ``exp(-beta rho_hat)``) and ``B = budget_share * expm1(beta tol)``, a
-        set of cells whose bounds ``sum_c count_c exp(-beta (L_c - rho_hat))`` add
-        up to at most B is skipped: every cell whose bound is below ``B / C``, then,
-        among the rest, the smallest bounds while the running total stays below B.
-        The interval width is then at most ``log1p(B) / beta < tol``. Returns
-        ``(q, rows, log_skipped)``: the (query, row) pairs sorted by query and, per
-        query, the log of the bound on the skipped mass ``sum exp(-beta rho_i)``
-        (-inf when nothing was skipped).
-        """
-        K, C = len(P), self.n_cells
-        L = self.lower_bounds(P)
-        c1, rho_hat = self._rho_hat(P, L)
-        log_b = math.log(budget_share * math.expm1(beta * tolerance))
-        thr = log_b - math.log(max(C, 1))
+        if len(rows1):
+            np.minimum.at(rho_hat, q1, self.rho_of(P, q1, rows1) - self.store.logw[rows1])
         finite = np.isfinite(rho_hat)
         rh = np.where(finite, rho_hat, 0.0)
-        a = L
-        a *= -beta                        # L is a fresh array: reuse it
-        a += (beta * rh)[:, None]
-        a += self.log_count[None]
-        mask = a > thr
-        mask[np.arange(K), c1] = True
-        mask[~finite] = True              # no usable reference: evaluate everything
-        # skipped mass of the cheap rule, relative to B (each term <= 1 / C)
+        skipped = np.zeros(K)
+        if B and min_only:
+            keepb = (Lb < rho_hat[:, None]) | ~finite[:, None]
+            qb, bb = np.nonzero(keepb)
+            qc, cells = _expand_ranges(qb, self.block_cell_start[bb], self.block_cell_end[bb])
+        elif B:
+            a = Lb
+            a *= -beta
+            a += (beta * rh)[:, None]
+            a += self.b_log_count[None]
+            thr = log_b - math.log(2.0 * B)     # blocks may use half of the budget
+            keepb = a > thr
+            keepb[np.arange(K), b1] = True
+            keepb[~finite] = True
+            ea = np.exp(np.minimum(a, thr) - log_b)
+            ea[keepb] = 0.0
+            skipped = ea.sum(axis=1)
+            qb, bb = np.nonzero(keepb)
+            qc, cells = _expand_ranges(qb, self.block_cell_start[bb], self.block_cell_end[bb])
+        else:
+            qc, cells = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if len(self.loose):
+            qc = np.concatenate([qc, np.repeat(np.arange(K), len(self.loose))])
+            cells = np.concatenate([cells, np.tile(self.loose, K)])
+            o = np.argsort(qc, kind='stable')
+            qc, cells = qc[o], cells[o]
+        return rho_hat, finite, rh, skipped, qc, cells
+
+    def select(self, P: np.ndarray, beta: float, tolerance: float, budget_share: float = 0.5):
+        """Rows to evaluate for each query so that the skipped mass is certified negligible.
+
+        With ``rho_hat`` an upper bound on min_i rho_i (so the evaluated mass is at
+        least ``exp(-beta rho_hat)``) and ``B = budget_share * expm1(beta tol)``,
+        blocks and then cells are skipped while the sum of their bounds
+        ``count exp(-beta (L - rho_hat))`` stays at most B: blocks whose bound is
+        below ``B / (2 n_blocks)``, cells whose bound is below ``B / (2 n_cells)``,
+        then, greedily, the smallest remaining cell bounds. The interval width is
+        then at most ``log1p(B) / beta < tol``. Returns ``(q, rows, log_skipped)``:
+        the (query, row) pairs sorted by query and, per query, the log of the bound
+        on the skipped mass ``sum exp(-beta rho_i)`` (-inf when nothing was skipped).
+        """
+        K, C = len(P), self.n_cells
+        # B <= 1/2 keeps the cell of the rho_hat minimiser (bound >= 0 > log B) evaluated
+        log_b = math.log(min(budget_share * math.expm1(beta * tolerance), 0.5))
+        rho_hat, finite, rh, skipped, qc, cells = self._candidates(P, beta, log_b)
+        a = self.cell_bounds(P[qc], cells)
+        a *= -beta
+        a += beta * rh[qc]
+        a += self.log_count[cells]
+        thr = log_b - math.log(2.0 * max(C, 1))
+        keep = (a > thr) | ~finite[qc]
         ea = np.exp(np.minimum(a, thr) - log_b)
-        ea[mask] = 0.0
-        skipped = ea.sum(axis=1)
-        # greedy second pass over candidates that could still be skipped
-        qk, ck = np.nonzero(mask & (a <= log_b))
-        if len(qk):
-            av = a[qk, ck]
-            keepc1 = ck != c1[qk]
-            qk, ck, av = qk[keepc1], ck[keepc1], av[keepc1]
+        ea[keep] = 0.0
+        skipped += np.bincount(qc, weights=ea, minlength=K)
+        # greedy: the smallest remaining bounds while the running total stays <= B
+        cand = np.nonzero(keep & (a <= log_b))[0]
+        if len(cand):
+            qk, av = qc[cand], a[cand]
             o = np.lexsort((av, qk))
-            qk, ck, av = qk[o], ck[o], av[o]
+            cand, qk, av = cand[o], qk[o], av[o]
             val = np.exp(av - log_b)
             cs = np.cumsum(val)
             first = np.searchsorted(qk, qk, 'left')
-            seg_cs = cs - (cs[first] - val[first]) + skipped[qk]
-            drop = seg_cs <= 1.0
-            mask[qk[drop], ck[drop]] = False
+            drop = cs - (cs[first] - val[first]) + skipped[qk] <= 1.0
+            keep[cand[drop]] = False
             skipped += np.bincount(qk[drop], weights=val[drop], minlength=K)
         with np.errstate(divide='ignore'):
             log_skipped = np.where(finite & (skipped > 0), np.log(skipped) + log_b - beta * rh,
                                    -np.inf)
-        qs, cs_ = np.nonzero(mask)
-        q, rows = self.expand(qs, cs_)
+        sel = np.nonzero(keep)[0]
+        q, rows = self.expand(qc[sel], cells[sel])
         return q, rows, log_skipped
 
     def select_min(self, P: np.ndarray):
-        """Rows whose minimum is the certified min_i rho_i: cells with ``L_c < rho_hat``."""
-        K = len(P)
-        L = self.lower_bounds(P)
-        c1, rho_hat = self._rho_hat(P, L)
-        mask = L < rho_hat[:, None]
-        mask[np.arange(K), c1] = True
-        qk, ck = np.nonzero(mask)
-        return self.expand(qk, ck)
+        """(q, rows, rho_hat): the certified min_i rho_i of query k is
+        ``min(rho_hat[k], min over its rows)`` (every other cell has ``L_c >= rho_hat``)."""
+        rho_hat, finite, rh, _, qc, cells = self._candidates(P, 1.0, 0.0, min_only=True)
+        L = self.cell_bounds(P[qc], cells)
+        sel = np.nonzero((L < rho_hat[qc]) | ~finite[qc])[0]
+        q, rows = self.expand(qc[sel], cells[sel])
+        return q, rows, rho_hat
 
     # ---- incremental update ------------------------------------------------
     def _cell_ids(self, means) -> np.ndarray:
@@ -301,6 +392,7 @@ class CellIndex:
             ids[~found] = C0 + inv
             m = len(newk)
             self._grow_cells(m)
+            self.loose = np.concatenate([self.loose, C0 + np.arange(m)])
             allk = np.concatenate([self.keys, newk])
             allc = np.concatenate([self.key_cell, C0 + np.arange(m)])
             o = np.argsort(allk, kind='stable')
@@ -322,6 +414,7 @@ class CellIndex:
         self.main_end = np.concatenate([self.main_end, z])
         self.delta_start = np.concatenate([self.delta_start, z])
         self.delta_end = np.concatenate([self.delta_end, z])
+        self.cell_block = np.concatenate([self.cell_block, np.full(m, -1, np.int64)])
 
     def _widen(self, cells, means, rad, kappa):
         np.minimum.at(self.lo, cells, means)
@@ -331,6 +424,17 @@ class CellIndex:
         np.maximum.at(self.rmax, cells, rad)
         np.minimum.at(self.kmin, cells, kappa)
         np.maximum.at(self.kmax, cells, kappa)
+        blk = self.cell_block[cells]
+        inb = blk >= 0
+        if inb.any():
+            b, mu, rd, kp = blk[inb], means[inb], rad[inb], kappa[inb]
+            np.minimum.at(self.b_lo, b, mu)
+            np.maximum.at(self.b_hi, b, mu)
+            np.minimum.at(self.b_lo_in, b, mu - rd[:, None])
+            np.maximum.at(self.b_hi_in, b, mu + rd[:, None])
+            np.maximum.at(self.b_rmax, b, rd)
+            np.minimum.at(self.b_kmin, b, kp)
+            np.maximum.at(self.b_kmax, b, kp)
 
     def append(self, means, s6, kappa, smax, src, n_src: int) -> None:
         """Index new rows; rebuilds when the delta segment outgrows a quarter of the main one."""
@@ -355,6 +459,8 @@ class CellIndex:
         rad = self.c_eps * np.asarray(smax, float) + self.robot_radius
         self._widen(cells, means, rad, np.asarray(kappa, float))
         np.add.at(self.count, cells, 1.0)
+        blk = self.cell_block[cells]
+        np.add.at(self.b_count, blk[blk >= 0], 1.0)
         # Rewrite the delta segment (old delta rows + new rows) sorted by cell.
         n0 = st.n
         st.reserve(n0 + k)
