@@ -68,7 +68,7 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
 
     poses_cam = read_open3d_log(str(ICL / 'trajectory.log'))
     n = len(poses_cam) if frames <= 0 else min(frames, len(poses_cam))
-    poses_cam = poses_cam[:n]
+    # Alignment and velocities from the whole trajectory, so --frames N gives a prefix.
     T = base_poses(poses_cam)
     dt = 1.0 / 30.0
     pos = T[:, :3, 3]
@@ -76,6 +76,7 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
     vel = np.gradient(pos, dt, axis=0)
     speed = np.einsum('ni,ni->n', vel, T[:, :3, 0])   # forward component
     omega = np.gradient(yaw, dt)
+    end = T[-1]
 
     cam = PinholeCamera.primesense().scaled(640 // scale, 480 // scale)
     model = cv.CameraModel(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
@@ -106,9 +107,8 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
         add('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', t_ns,
             cv.make_camera_info(model, stamp, 'camera_optical'))
     # The scenario's goal: where the recorded trajectory ends (latched, like RViz's goal tool).
-    end = T[n - 1]
     add('/goal_pose', 'geometry_msgs/msg/PoseStamped', T0_NS,
-        cv.make_pose_stamped(end[0, 3], end[1, 3], end[2, 3], float(yaw[n - 1]),
+        cv.make_pose_stamped(end[0, 3], end[1, 3], end[2, 3], float(yaw[-1]),
                              cv.ns_to_stamp(T0_NS), 'map'))
     msgs.sort(key=lambda m: m.log_time_ns)
     if out.exists():

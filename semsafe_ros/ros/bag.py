@@ -268,6 +268,7 @@ class BagPlayer:
             from rosgraph_msgs.msg import Clock
             self._clock_pub = node.create_publisher(Clock, '/clock', 10)
         self._stop = threading.Event()
+        self._last_clock = -1
         self.stats = PlayStats()
 
     def stop(self):
@@ -285,9 +286,12 @@ class BagPlayer:
     def _publish_clock(self, t_ns: int):
         from rosgraph_msgs.msg import Clock
         from .convert import ns_to_stamp
+        if t_ns <= self._last_clock:
+            return  # /clock never runs backwards
+        self._last_clock = t_ns
         self._clock_pub.publish(Clock(clock=ns_to_stamp(t_ns)))
 
-    def _sleep_until(self, wall_target: float, bag_t0: int, wall_t0: float):
+    def _sleep_until(self, wall_target: float, bag_t0: int, wall_t0: float, next_ns: int):
         # Sleep in short slices so Ctrl-C and /clock stay responsive.
         while not self._stop.is_set():
             dt = wall_target - time.monotonic()
@@ -296,7 +300,7 @@ class BagPlayer:
             time.sleep(min(dt, 0.01))
             if self._clock_pub is not None:
                 bag_now = bag_t0 + int((time.monotonic() - wall_t0) * self.rate * 1e9)
-                self._publish_clock(bag_now)
+                self._publish_clock(min(bag_now, next_ns - 1))
 
     def _prefetch(self, q, done):
         # Chunk decompression (tens of ms for image chunks) happens here, not between sends.
@@ -319,6 +323,7 @@ class BagPlayer:
         t_start = time.monotonic()
         while not self._stop.is_set():
             q, err = queue.Queue(maxsize=256), []
+            self._last_clock = -1  # a new loop starts the clock again
             reader = threading.Thread(target=self._prefetch, args=(q, err), daemon=True)
             reader.start()
             wall_t0, bag_t0 = None, None
@@ -329,7 +334,7 @@ class BagPlayer:
                 if bag_t0 is None:
                     wall_t0, bag_t0 = time.monotonic(), m.log_time_ns
                 target = wall_t0 + (m.log_time_ns - bag_t0) * 1e-9 / self.rate
-                self._sleep_until(target, bag_t0, wall_t0)
+                self._sleep_until(target, bag_t0, wall_t0, m.log_time_ns)
                 if self._stop.is_set():
                     break
                 if self._clock_pub is not None:

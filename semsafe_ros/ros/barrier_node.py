@@ -31,8 +31,9 @@ class BarrierNode(Node):
     node_name = 'barrier_node'
     executor_threads = 3
 
-    def __init__(self):
-        super().__init__(self.node_name)
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) let tests run the node in-process.
+        super().__init__(self.node_name, **node_kwargs)
         P = self._p = {}
         P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame of the map and odometry')
         P['epsilon'] = declare(self, 'epsilon', 0.1, 'AV@R level eps (confidence 1 - eps)',

@@ -42,8 +42,9 @@ QP_STATE_NAMES = ('u_accel', 'u_tan_steer', 'u_ref_accel', 'u_ref_tan_steer', 'd
 class CbfControllerNode(Node):
     node_name = 'cbf_controller'
 
-    def __init__(self):
-        super().__init__(self.node_name)
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) let tests run the node in-process.
+        super().__init__(self.node_name, **node_kwargs)
         P = self._p = {}
         P['rate_hz'] = declare(self, 'rate_hz', 20.0, 'command rate', 1.0, 500.0)
         P['trigger'] = declare(self, 'trigger', 'timer', "'timer': commands at rate_hz; "

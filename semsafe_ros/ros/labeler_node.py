@@ -28,8 +28,9 @@ from .node_main import run_node
 class SemanticLabelerNode(Node):
     node_name = 'semantic_labeler'
 
-    def __init__(self):
-        super().__init__(self.node_name)
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) let tests run the node in-process.
+        super().__init__(self.node_name, **node_kwargs)
         P = self._p = {}
         P['annotation_file'] = declare(self, 'annotation_file', '', '3D annotation file '
                                        '(labelled boxes); "" = geometry-only (kappa = 1)')

@@ -42,8 +42,9 @@ ODOM_MAX_GAP = 0.5
 class GaussianMapperNode(Node):
     node_name = 'gaussian_mapper'
 
-    def __init__(self):
-        super().__init__(self.node_name)
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) let tests run the node in-process.
+        super().__init__(self.node_name, **node_kwargs)
         P = self._p = {}
         P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame (the odometry frame)')
         P['camera_extrinsic'] = declare(self, 'camera_extrinsic', OPTICAL_EXTRINSIC,

@@ -30,8 +30,9 @@ class AStarPlannerNode(Node):
     executable = 'astar_planner'
     executor_threads = 2
 
-    def __init__(self):
-        super().__init__(self.node_name)
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) let tests run the node in-process.
+        super().__init__(self.node_name, **node_kwargs)
         P = self._p = {}
         P['frame_id'] = declare(self, 'frame_id', 'map', 'world frame')
         P['rate_hz'] = declare(self, 'rate_hz', 2.0, 'replanning check rate', 0.1, 50.0)
