@@ -47,10 +47,16 @@ class QpParams:
     tol: float = 1e-6             # feasibility tolerance of the post-solve check
     dt: float = 0.01              # control period: bounds the braking fallback near rest
     max_iter: int = 50
+    # What a failed step returns: 'max_row' = the input maximising the safety row over the
+    # box (braking when approaching, steering toward the ascent direction); 'brake' = the
+    # model's hardest braking input only.
+    fallback: str = 'max_row'
 
     def __post_init__(self):
         if not (self.lambda_delta > 0 and self.tol > 0 and self.dt > 0 and self.max_iter > 0):
             raise ValueError(f'invalid QpParams {self}')
+        if self.fallback not in ('max_row', 'brake'):
+            raise ValueError(f"QpParams.fallback must be 'max_row' or 'brake', got {self.fallback!r}")
 
 
 @dataclass
@@ -122,6 +128,11 @@ class CbfQpController:
             u = self.dyn.brake_input(x, ascent=ascent, dt=self.params.dt)
             lo, hi = self.dyn.input_bounds(x)
             u = np.clip(u, lo, hi)
+            if self.params.fallback == 'max_row' and a_s is not None and _finite(a_s, b_s):
+                # The input that comes closest to the safety row: maximise a_s . u over the box;
+                # inputs the row does not involve keep the braking value.
+                tol = 1e-9 * (1.0 + float(np.abs(a_s).max()))
+                u = np.where(a_s > tol, hi, np.where(a_s < -tol, lo, u))
         else:
             u = np.zeros(self._m)
         margin = float(a_s @ u - b_s) if a_s is not None and _finite(a_s, b_s) else float('nan')

@@ -37,11 +37,21 @@ class RowGains:
     gamma_p: float = 1.0    # perception gain (ground robots) [1/s]
     k1_p: float = 1.0       # perception HOCBF gains (double integrator) [1/s]
     k2_p: float = 1.0
+    # Curvature budget kappa_bar [1/scene unit] of the relative-degree-2 rows: they ask for
+    # kappa_bar |v|^2 more h_ddot than the local Hessian does, i.e. they budget for the
+    # barrier's level sets curving toward the robot faster ahead than where it is now (a
+    # splat's soft-min is bumpy at the Gaussians' scale). Steady state: h >= kappa_bar |v|^2
+    # / (k1 k2), a speed-dependent standoff. 0 gives the plain HOCBF of eq. 14.
+    curvature_budget: float = 0.0
 
     def __post_init__(self):
         for k, v in vars(self).items():
-            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
-                raise ValueError(f'RowGains.{k} must be a finite positive number, got {v!r}')
+            if k == 'curvature_budget':
+                ok = isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)
+            else:
+                ok = isinstance(v, (int, float)) and v > 0 and math.isfinite(v)
+            if not ok:
+                raise ValueError(f'RowGains.{k} must be a finite {"non-negative" if k == "curvature_budget" else "positive"} number, got {v!r}')
 
 
 def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
@@ -51,7 +61,8 @@ def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
         v = np.asarray(x[3:6], dtype=float)
         hess = np.asarray(hess, dtype=float)
         hdot = float(grad @ v)
-        b = -(float(v @ hess @ v) + (gains.k1 + gains.k2) * hdot + gains.k1 * gains.k2 * h)
+        b = -(float(v @ hess @ v) + (gains.k1 + gains.k2) * hdot + gains.k1 * gains.k2 * h) \
+            + gains.curvature_budget * float(v @ v)
         return grad.copy(), b
     c, s = math.cos(x[2]), math.sin(x[2])
     ge = grad[0] * c + grad[1] * s
@@ -63,7 +74,8 @@ def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
         gp = -grad[0] * s + grad[1] * c
         eHe = hess[0, 0] * c * c + 2.0 * hess[0, 1] * c * s + hess[1, 1] * s * s
         a = np.array([ge, gp * v * v / dyn.wheelbase])
-        b = -(v * v * eHe + (gains.k1 + gains.k2) * v * ge + gains.k1 * gains.k2 * h)
+        b = -(v * v * eHe + (gains.k1 + gains.k2) * v * ge + gains.k1 * gains.k2 * h) \
+            + gains.curvature_budget * v * v
         return a, b
     raise TypeError(f'no safety row for dynamics {type(dyn).__name__}')
 
