@@ -120,7 +120,7 @@ def test_culled_equals_exact_within_tolerance_on_plant(plant_map, plant_barrier)
         assert cu.bound_low <= ex.h_s + 1e-12 and ex.h_s <= cu.bound_high + 1e-12
         assert cu.bound_high - cu.bound_low <= 1e-4 * (1 + 1e-9)
         assert abs(cu.h_s - ex.h_s) <= 1e-4
-        assert cu.min_rho == ex.min_rho
+        assert cu.min_rho == pytest.approx(ex.min_rho, abs=1e-12)
         assert cu.evaluated < ex.evaluated == ex.total
         np.testing.assert_allclose(cu.grad, ex.grad, atol=1e-3 * max(1, np.abs(ex.grad).max()))
         assert batch['h_s'][k] == pytest.approx(cu.h_s, abs=1e-12)

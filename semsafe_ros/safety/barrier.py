@@ -34,7 +34,7 @@ import numpy as np
 
 from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty
 
-from .avar import SYM6, c_epsilon, clearance_terms, sym6
+from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
 
 DERIV_WEIGHT_FLOOR = 1e-14
@@ -250,47 +250,60 @@ class SafetyBarrier:
         idx = self.index
         st = idx.store
         if rows is None:
-            r = P[0][:, None] - st.means
-            s6, kap, logw = st.s6, st.kappa, st.logw
+            rho = self._exact_rho(P[0])
         else:
             r = (P[q].T if K > 1 else P[0][:, None]) - st.means[:, rows]
-            s6, kap, logw = st.s6[:, rows], st.kappa[rows], st.logw[rows]
-        kv = idx.kappa_const if idx.uniform_kappa else kap
-        rho = clearance_terms(r, s6, kv, self.c_eps, self.params.robot_radius, order=0)
-        if idx.n_alive < st.n:
-            rho -= logw                        # rows that no longer count: rho = +inf
-        z = rho * -beta
+            kv = idx.kappa_const if idx.uniform_kappa else st.kappa[rows]
+            rho = clearance_terms(r, st.s6[:, rows], kv, self.c_eps, self.params.robot_radius,
+                                  order=0)
+            if idx.n_alive < st.n:
+                rho -= st.logw[rows]               # rows that no longer count: rho = +inf
         if K == 1:
-            starts = np.zeros(1, np.int64)
-            zmax = np.array([z.max()])
-            e = np.exp(z - zmax[0], out=z)
+            # Only rows within (40 + log n)/beta of the minimum get an exponential: the others
+            # have weight < e^-40 / n each and their total, below double precision, is added
+            # to the skipped mass so the certificate stays exact.
+            n = len(rho)
+            mn = float(rho.min())
+            zmax = np.array([-beta * mn])
+            min_rho = np.array([mn])
+            evaluated = np.array([n])
+            cut_z = 40.0 + math.log(max(n, 1))
+            near = np.nonzero(rho <= mn + cut_z / beta)[0]
+            e = np.exp((mn - rho[near]) * beta)
             S = np.array([e.sum()])
-            min_rho = np.array([-zmax[0] / beta]) if beta > 0 else np.array([rho.min()])
-            evaluated = np.array([len(rho)])
+            far = n - len(near)
+            if far:
+                log_skipped = np.logaddexp(log_skipped, math.log(far) - cut_z - beta * mn)
+            keep = near[e > DERIV_WEIGHT_FLOOR]
+            e_keep = e[e > DERIV_WEIGHT_FLOOR]
         else:
+            z = rho * -beta
             starts = np.searchsorted(q, np.arange(K))
             zmax = np.maximum.reduceat(z, starts)
             e = np.exp(z - zmax[q])
             S = np.add.reduceat(e, starts)
             min_rho = np.minimum.reduceat(rho, starts)
             evaluated = np.diff(np.append(starts, len(q)))
+            keep = np.nonzero(e > DERIV_WEIGHT_FLOOR)[0]
+            e_keep = e[keep]
         with np.errstate(divide='ignore'):
             log_s = zmax + np.log(S)
         h = -log_s / beta
         low = -np.logaddexp(log_s, log_skipped) / beta
         # Derivatives only where the weight is representable.
-        keep = np.nonzero(e > DERIV_WEIGHT_FLOOR)[0]
-        _, g, H6 = clearance_terms(r[:, keep], s6[:, keep], kap[keep], self.c_eps,
+        rk = keep if rows is None else rows[keep]
+        pk = P[0][:, None] if K == 1 else P[q[keep]].T
+        _, g, H6 = clearance_terms(pk - st.means[:, rk], st.s6[:, rk], st.kappa[rk], self.c_eps,
                                    self.params.robot_radius, order=2)
         gg6 = g[_I6] * g[_J6]
         H6 -= beta * gg6
         if K == 1:
-            w = e[keep] / S[0]
+            w = e_keep / S[0]
             grad = (g @ w)[None]
             hs6 = (H6 @ w)[None]
         else:
             qk = q[keep]
-            w = e[keep] / S[qk]
+            w = e_keep / S[qk]
             grad = np.stack([np.bincount(qk, weights=g[k] * w, minlength=K) for k in range(3)],
                             axis=1)
             hs6 = np.stack([np.bincount(qk, weights=H6[k] * w, minlength=K) for k in range(6)],
@@ -302,6 +315,47 @@ class SafetyBarrier:
         return {'h_s': h, 'grad': grad, 'hessian': hess, 'min_rho': min_rho,
                 'bound_low': np.minimum(low, h), 'bound_high': h.copy(),
                 'evaluated': evaluated.astype(np.int64)}
+
+    def _exact_rho(self, p) -> np.ndarray:
+        """rho of every stored row at one position (dead rows +inf), in preallocated buffers:
+        large fresh temporaries cost page faults that dominate the exact path otherwise."""
+        st = self.index.store
+        n = st.n
+        ws = getattr(self, '_ws', None)
+        if ws is None or ws.shape[1] < n:
+            ws = self._ws = np.empty((6, max(n, 1)))
+        r0, r1, r2, t, qq, tmp = (w[:n] for w in ws)
+        M, S = st.means, st.s6
+        np.subtract(p[0], M[0], out=r0)
+        np.subtract(p[1], M[1], out=r1)
+        np.subtract(p[2], M[2], out=r2)
+        np.multiply(r0, r0, out=t)
+        t += np.multiply(r1, r1, out=tmp)
+        t += np.multiply(r2, r2, out=tmp)
+        if (t < M_FLOOR * M_FLOOR).any():          # robot on a mean: the general kernel
+            r = np.stack([r0, r1, r2])
+            kv = self.index.kappa_const if self.index.uniform_kappa else st.kappa
+            rho = clearance_terms(r, S, kv, self.c_eps, self.params.robot_radius, order=0)
+            return rho - st.logw if self.index.n_alive < n else rho
+        np.multiply(S[3], r1, out=qq)              # cross terms: 2 (S01 r1 + S02 r2) r0 + 2 S12 r1 r2
+        qq += np.multiply(S[4], r2, out=tmp)
+        qq *= r0
+        qq += np.multiply(np.multiply(S[5], r1, out=tmp), r2, out=tmp)
+        qq *= 2.0
+        for k, rk in ((0, r0), (1, r1), (2, r2)):
+            qq += np.multiply(np.multiply(S[k], rk, out=tmp), rk, out=tmp)
+        qq /= t
+        np.maximum(qq, S2_FLOOR, out=qq)
+        np.sqrt(qq, out=qq)
+        np.sqrt(t, out=t)
+        qq *= self.c_eps
+        t -= qq
+        t -= self.params.robot_radius
+        if not self.index.uniform_kappa or self.index.kappa_const != 1.0:
+            t *= st.kappa
+        if self.index.n_alive < n:
+            t -= st.logw
+        return t
 
     def _rho_rows(self, P, q, rows):
         st = self.index.store
