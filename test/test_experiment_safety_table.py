@@ -1,0 +1,55 @@
+"""safety-table experiment: a tiny run end to end, its files, and its internal consistency."""
+import json
+
+import numpy as np
+import pytest
+
+from semsafe_ros.cli import main as cli_main
+from semsafe_ros.cli.experiment import parse_overrides
+from semsafe_ros.experiments import load
+from semsafe_ros.experiments import safety_table as st
+from semsafe_ros.experiments.results import write_results
+
+
+def test_circle_pairs_are_opposite_and_outside(plant_map):
+    starts, goals = st.circle_pairs(plant_map, 8, 0.6, 0)
+    lo, hi = plant_map.bounds()
+    c = 0.5 * (lo + hi)
+    np.testing.assert_allclose(starts + goals, 2 * c[None].repeat(8, 0), atol=1e-12)
+    r = np.linalg.norm((starts - c)[:, [0, 2]], axis=1)
+    np.testing.assert_allclose(r, r[0])
+    assert r[0] > 0.5 * max(hi[0] - lo[0], hi[2] - lo[2])
+    np.testing.assert_allclose(starts[:, 1], c[1])          # horizontal circle (y up)
+
+
+@pytest.mark.slow
+def test_tiny_safety_table_end_to_end(tmp_path, plant_ply):
+    out = tmp_path / 'exp' / 'safety-table'
+    summary = st.main(trials=2, out_dir=str(out), quick=True, sizes=(8000,), steps=60,
+                      baseline_trials=1, progress=lambda m: None)
+    for f in ('table.md', 'results.json', 'safety_trajectories.png', 'safety_time_per_step.png'):
+        assert (out / f).stat().st_size > 0
+    res = json.loads((out / 'results.json').read_text())['results']
+    assert {r['method'] for r in res} == {'ours c=0.75', 'ours c=0.90', 'per-Gaussian'}
+    for r in res:
+        assert 0.0 <= r['safety_rate'] <= 100.0 and r['step_ms_median'] > 0
+        assert r['min_clearance_worst'] <= r['min_clearance_mean']
+        # A run whose worst ground-truth clearance is >= 0 is 100% safe, and only then.
+        assert (r['safety_rate'] == 100.0) == (r['min_clearance_worst'] >= 0.0)
+        assert r['goal_progress'] <= 1.0 and r['control_deviation'] >= 0.0
+    assert summary['results'] == res
+    docs = tmp_path / 'docs' / 'RESULTS.md'
+    write_results(tmp_path / 'exp', docs)
+    text = docs.read_text()
+    assert '| scene | method |' in text and 'results/safety-table/safety_trajectories.png' in text
+    assert (tmp_path / 'docs' / 'results' / 'safety-table' / 'safety_trajectories.png').exists()
+
+
+def test_overrides_and_unknown_names():
+    kw = parse_overrides(st.Settings, ['sizes=1000,2000', 'baseline_trials=3', 'margin=0.05'])
+    assert kw == {'sizes': (1000, 2000), 'baseline_trials': 3, 'margin': 0.05}
+    with pytest.raises(ValueError, match='unknown setting'):
+        parse_overrides(st.Settings, ['nope=1'])
+    with pytest.raises(ValueError, match='unknown experiment'):
+        load('no-such-experiment')
+    assert cli_main(['experiment', 'no-such-experiment']) == 1
