@@ -1,0 +1,482 @@
+"""Incremental RGB-D fusion into an attributed Gaussian map (issue 5, DESIGN.md section 1).
+
+One Gaussian per occupied voxel of a hashed grid (the voxel budget that
+bounds the map). Per integrated frame, vectorised:
+
+1. back-project every ``pixel_stride``-th pixel with valid depth; normals from
+   central differences on that pixel grid (none across depth jumps);
+2. aggregate the frame's points per voxel (weighted by the depth-noise model,
+   ``w = (sigma_z(1 m) / sigma_z(z))^2``): weight, mean, scatter, normal, colour;
+3. merge into existing Gaussians with Chan's parallel mean/scatter update,
+   create Gaussians in voxels seen for the first time;
+4. free-space evidence: Gaussians whose projection lands on a pixel (and its
+   neighbourhood) measured clearly *behind* them were seen through; their
+   occupancy log-odds drop and they are pruned below ``prune_log_odds``;
+5. per-Gaussian position information ``H_i`` of this view from the shared
+   information model (:mod:`semsafe_ros.render.information`) is added.
+
+A voxel seen in a single frame stays tentative (kept, not exported) until a
+second frame confirms it (``min_observations``): single sightings are the
+least accurate and most often noise.
+
+Exported Gaussians are surface-aligned: the normal axis is thin, the two
+tangent axes follow the spread of the points seen in the voxel, floored by the
+pixel footprint at the depth they were seen from and capped by the voxel.
+The opacity logit *is* the occupancy log-odds.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import numpy as np
+
+from semsafe_ros.map.gaussians import SH_C0, GaussianMap, rotmat_to_quat
+
+log = logging.getLogger(__name__)
+
+_OFF = 1 << 20          # voxel index offset so that packed keys are non-negative
+_MASK = (1 << 21) - 1
+
+
+@dataclass
+class FusionParams:
+    voxel_size: float = 0.03          # [m] one Gaussian per voxel: the map's resolution and budget
+    pixel_stride: int = 4             # use every k-th pixel in u and v
+    min_depth: float = 0.1            # [m] valid depth range; outside is ignored
+    max_depth: float = 6.0
+    depth_scale: float = 1000.0       # integer depth images are divided by this
+    # Depth noise sigma_z(z) = depth_sigma0 + depth_sigma2 * z^2 (structured-light RGB-D).
+    depth_sigma0: float = 0.0012
+    depth_sigma2: float = 0.0019
+    edge_jump: float = 0.04           # relative depth jump (per pixel) that breaks a normal
+    max_weight: float = 2000.0        # cap on accumulated weight: old evidence slowly forgotten
+    # Occupancy log-odds (the opacity logit).
+    log_odds_hit: float = 0.85
+    log_odds_miss: float = 0.4
+    log_odds_init: float = 0.0
+    log_odds_min: float = -3.0
+    log_odds_max: float = 4.6         # opacity 0.99
+    prune_log_odds: float = -1.0      # pruned when seen through until opacity < 0.27
+    free_space_margin: float = 2.0    # [voxels] a measurement must lie this far behind (plus 3 sigma_z)
+    # Shape of the exported Gaussians.
+    tangent_scale: float = 1.0        # tangent sigma = this * std of the voxel's points ...
+    footprint_scale: float = 0.5      # ... but at least this * pixel footprint (pixel_stride * z / f)
+    thickness_ratio: float = 0.1      # normal sigma = this * smallest tangent sigma
+    min_thickness: float = 5e-4       # [m]
+    max_gaussians: int = 500_000      # budget: weakest fused Gaussians are dropped beyond it
+    min_observations: int = 2         # a fused Gaussian joins the map once seen in this many frames
+    # Position information H_i from the shared information model, every integrated view.
+    information: bool = True
+    info_width: int = 80              # render resolution of the information model
+    info_height: int = 60
+
+    def __post_init__(self):
+        if not self.voxel_size > 0:
+            raise ValueError(f'voxel_size must be > 0, got {self.voxel_size}')
+        if int(self.pixel_stride) < 1:
+            raise ValueError(f'pixel_stride must be >= 1, got {self.pixel_stride}')
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError(f'need 0 <= min_depth < max_depth, got {self.min_depth}, '
+                             f'{self.max_depth}')
+        if self.max_gaussians < 1:
+            raise ValueError('max_gaussians must be >= 1')
+
+    def sigma_z(self, z):
+        return self.depth_sigma0 + self.depth_sigma2 * np.square(z)
+
+
+@dataclass
+class FrameStats:
+    frame: int                 # running count of integrated frames
+    points: int                # valid sampled depth points used
+    new: int                   # Gaussians created
+    updated: int               # existing Gaussians re-observed
+    seen_through: int          # Gaussians given free-space evidence
+    pruned: int                # Gaussians removed (free space or budget)
+    gaussians: int             # map size after the frame
+    seconds: float             # wall time of integrate()
+    info_seconds: float = 0.0  # of which the information model
+
+
+def pack_keys(ijk: np.ndarray) -> np.ndarray:
+    ijk = ijk.astype(np.int64) + _OFF
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    return np.stack([(keys >> 42) & _MASK, (keys >> 21) & _MASK, keys & _MASK], 1) - _OFF
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    return pack_keys(np.floor(points / voxel))
+
+
+def _orthonormal_tangents(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
+class GaussianFusion:
+    """Online RGB-D fusion; call :meth:`integrate` once per frame, read :attr:`map`."""
+
+    # Per-Gaussian state arrays of the fused layer (kept in one dict so add/prune stay uniform).
+    _STATE = {'keys': ((), np.int64), 'w': ((), float), 'mean': ((3,), float),
+              'm2': ((3, 3), float), 'nsum': ((3,), float), 'rgb': ((3,), float),
+              'foot': ((), float), 'lo': ((), float), 'hits': ((), np.int64),
+              'info': ((3, 3), float)}
+
+    def __init__(self, params: Optional[FusionParams] = None, noise=None):
+        self.params = params or FusionParams()
+        self.noise = noise
+        self.s = {k: np.zeros((0,) + shp, dtype=dt) for k, (shp, dt) in self._STATE.items()}
+        self._sorted = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self.prior: Optional[GaussianMap] = None
+        self._prior_keys = np.zeros(0, np.int64)
+        self.frames = 0
+        self._map: Optional[GaussianMap] = None
+        self._map_rows = np.zeros(0, np.int64)  # fused-state rows of the exported Gaussians
+        self._info_warned = False
+
+    # ---- public API ------------------------------------------------------
+    def __len__(self) -> int:
+        """Gaussians in the exported map (prior layer plus confirmed fused ones)."""
+        return int((self.s['hits'] >= self.params.min_observations).sum()) + \
+            (0 if self.prior is None else len(self.prior))
+
+    @property
+    def tentative(self) -> int:
+        """Fused voxels seen too few times to be exported yet."""
+        return int((self.s['hits'] < self.params.min_observations).sum())
+
+    def load_prior(self, gmap: GaussianMap) -> None:
+        """Continue mapping on top of a prior map (e.g. a splatfacto PLY).
+
+        Prior Gaussians keep their trained shape and colour; their voxels count
+        as observed (no fused Gaussian is created there); free-space evidence
+        lowers their opacity logit and prunes them like fused ones; their
+        ``info`` keeps accumulating.
+        """
+        gmap.validate()
+        self.prior = gmap.copy()
+        if self.prior.info is None:
+            self.prior.info = np.zeros((len(gmap), 3, 3))
+        self._prior_keys = np.unique(voxel_keys(self.prior.means, self.params.voxel_size))
+        # Fused Gaussians already inside prior voxels would duplicate them.
+        if len(self.s['keys']):
+            self._remove(np.isin(self.s['keys'], self._prior_keys))
+        self._map = None
+
+    @property
+    def map(self) -> GaussianMap:
+        """The current map as a :class:`GaussianMap` (prior layer first, then fused)."""
+        if self._map is None:
+            self._map_rows = np.nonzero(self.s['hits'] >= self.params.min_observations)[0]
+            fused = self._export(self._map_rows)
+            self._map = fused if self.prior is None else self.prior.concatenate(fused)
+        return self._map
+
+    def integrate(self, rgb: np.ndarray, depth: np.ndarray, camera, cam_to_world) -> FrameStats:
+        """Fuse one registered RGB-D frame.
+
+        ``rgb`` (H, W, 3) uint8; ``depth`` (H, W) float32 metres (NaN/0/out of
+        range invalid) or an integer image divided by ``params.depth_scale``;
+        ``camera`` a PinholeCamera of that size; ``cam_to_world`` 4x4 (optical frame).
+        """
+        t0 = time.perf_counter()
+        p = self.params
+        D = self._depth_metres(depth, camera)
+        T = np.asarray(cam_to_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f'cam_to_world must be a finite 4x4 matrix, got shape {T.shape}')
+        rgb = np.asarray(rgb)
+        if rgb.shape[:2] != D.shape or rgb.ndim != 3:
+            raise ValueError(f'rgb shape {rgb.shape} does not match depth {D.shape}')
+        R, t = T[:3, :3], T[:3, 3]
+
+        pts, nrm, nok, col, foot, w, grid = self._sample(rgb, D, camera, R, t)
+        new, updated, hit_idx = self._fuse(pts, nrm, nok, col, foot, w)
+        seen, pruned = self._free_space(grid, camera, R, t, hit_idx)
+        pruned += self._enforce_budget()
+        self.frames += 1
+        self._map = None
+        t_info = 0.0
+        if p.information and len(self):
+            t1 = time.perf_counter()
+            self._accumulate_information(camera, T)
+            t_info = time.perf_counter() - t1
+        return FrameStats(self.frames, len(pts), new, updated, seen, pruned, len(self),
+                          time.perf_counter() - t0, t_info)
+
+    # ---- steps -------------------------------------------------------------
+    def _depth_metres(self, depth, camera) -> np.ndarray:
+        p = self.params
+        d = np.asarray(depth)
+        if d.ndim != 2:
+            raise ValueError(f'depth must be (H, W), got shape {d.shape}')
+        if (d.shape[1], d.shape[0]) != (int(camera.width), int(camera.height)):
+            raise ValueError(f'depth is {d.shape[1]}x{d.shape[0]} but the camera is '
+                             f'{camera.width}x{camera.height}')
+        if d.dtype.kind in 'ui':
+            d = d.astype(np.float32) / np.float32(p.depth_scale)
+        elif d.dtype.kind != 'f':
+            raise ValueError(f'unsupported depth dtype {d.dtype}')
+        d = d.astype(np.float32, copy=True)
+        with np.errstate(invalid='ignore'):
+            d[~((d >= p.min_depth) & (d <= p.max_depth))] = np.nan  # NaN fails both
+        return d
+
+    def _sample(self, rgb, D, camera, R, t):
+        p = self.params
+        k = int(p.pixel_stride)
+        o = k // 2
+        Z = D[o::k, o::k].astype(np.float64)
+        v = np.arange(o, D.shape[0], k, dtype=np.float64)[:, None]
+        u = np.arange(o, D.shape[1], k, dtype=np.float64)[None, :]
+        X = (u - camera.cx) / camera.fx * Z
+        Y = (v - camera.cy) / camera.fy * Z
+        P = np.stack([X, Y, Z], axis=-1)                      # camera frame, NaN where invalid
+        # Central differences; a jump larger than edge_jump * z per pixel breaks the normal.
+        du = np.full_like(P, np.nan)
+        dv = np.full_like(P, np.nan)
+        du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+        dv[1:-1] = P[2:] - P[:-2]
+        lim = p.edge_jump * k * 2 * Z
+        with np.errstate(invalid='ignore'):
+            du[~(np.abs(du[..., 2]) < lim)] = np.nan
+            dv[~(np.abs(dv[..., 2]) < lim)] = np.nan
+        n = np.cross(du, dv)
+        nn = np.linalg.norm(n, axis=-1, keepdims=True)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            n = n / nn
+            n *= np.where(np.sum(n * P, axis=-1, keepdims=True) > 0, -1.0, 1.0)  # face the camera
+        valid = np.isfinite(Z)
+        grid = (Z, valid)
+        Pv, nv = P[valid], n[valid]
+        nok = np.isfinite(nv).all(axis=1)
+        nv[~nok] = 0.0
+        zv = Z[valid]
+        col = rgb[o::k, o::k][valid].astype(np.float64) / 255.0
+        w = np.square(p.sigma_z(1.0) / p.sigma_z(zv))
+        foot = k * zv / np.sqrt(camera.fx * camera.fy)  # [m] sample spacing on a fronto-parallel surface
+        return Pv @ R.T + t, nv @ R.T, nok, col, foot, w, grid
+
+    def _lookup(self, keys: np.ndarray) -> np.ndarray:
+        """Index of the fused Gaussian for each key, -1 where none."""
+        sk, si = self._sorted
+        if len(sk) == 0:
+            return np.full(len(keys), -1, np.int64)
+        j = np.minimum(np.searchsorted(sk, keys), len(sk) - 1)
+        return np.where(sk[j] == keys, si[j], -1)
+
+    def _resort(self):
+        order = np.argsort(self.s['keys'], kind='stable')
+        self._sorted = (self.s['keys'][order], order)
+
+    def _fuse(self, pts, nrm, nok, col, foot, w):
+        p = self.params
+        if len(pts) == 0:
+            return 0, 0, np.zeros(0, np.int64)
+        keys = voxel_keys(pts, p.voxel_size)
+        uk, inv = np.unique(keys, return_inverse=True)
+        m = len(uk)
+
+        def bsum(x):
+            return np.bincount(inv, weights=x, minlength=m)
+        Wb = bsum(w)
+        mb = np.stack([bsum(w * pts[:, a]) for a in range(3)], 1) / Wb[:, None]
+        d = pts - mb[inv]
+        m2b = np.empty((m, 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                m2b[:, a, b] = m2b[:, b, a] = bsum(w * d[:, a] * d[:, b])
+        wn = w * nok
+        nb = np.stack([bsum(wn * nrm[:, a]) for a in range(3)], 1)
+        cb = np.stack([bsum(w * col[:, a]) for a in range(3)], 1) / Wb[:, None]
+        zb = bsum(w * foot) / Wb  # pixel footprint of the samples
+
+        # Voxels held by the prior layer are already mapped.
+        if len(self._prior_keys):
+            keep = ~np.isin(uk, self._prior_keys, assume_unique=True)
+            uk, Wb, mb, m2b, nb, cb, zb = (a[keep] for a in (uk, Wb, mb, m2b, nb, cb, zb))
+        idx = self._lookup(uk)
+        old = idx >= 0
+        s = self.s
+        if old.any():
+            i = idx[old]
+            Wa, Wn = s['w'][i], Wb[old]
+            Wt = Wa + Wn
+            delta = mb[old] - s['mean'][i]
+            s['mean'][i] += delta * (Wn / Wt)[:, None]
+            s['m2'][i] += m2b[old] + np.einsum('ni,nj->nij', delta, delta) * (Wa * Wn / Wt)[:, None, None]
+            s['rgb'][i] += (cb[old] - s['rgb'][i]) * (Wn / Wt)[:, None]
+            s['foot'][i] += (zb[old] - s['foot'][i]) * (Wn / Wt)
+            s['nsum'][i] += nb[old]
+            # Forgetting: beyond max_weight old and new evidence keep their ratio but not their sum.
+            f = np.minimum(1.0, p.max_weight / Wt)
+            s['w'][i] = Wt * f
+            s['m2'][i] *= f[:, None, None]
+            s['nsum'][i] *= f[:, None]
+            s['lo'][i] = np.minimum(s['lo'][i] + p.log_odds_hit, p.log_odds_max)
+            s['hits'][i] += 1
+        nnew = int((~old).sum())
+        if nnew:
+            add = {'keys': uk[~old], 'w': Wb[~old], 'mean': mb[~old], 'm2': m2b[~old],
+                   'nsum': nb[~old], 'rgb': cb[~old], 'foot': zb[~old],
+                   'lo': np.full(nnew, p.log_odds_init + p.log_odds_hit),
+                   'hits': np.ones(nnew, np.int64), 'info': np.zeros((nnew, 3, 3))}
+            for k in s:
+                s[k] = np.concatenate([s[k], add[k]])
+            self._resort()
+        hit_idx = np.concatenate([idx[old], np.arange(len(s['keys']) - nnew, len(s['keys']))])
+        return nnew, int(old.sum()), hit_idx
+
+    def _free_space(self, grid, camera, R, t, hit_idx):
+        """Lower the occupancy of Gaussians that this frame saw through; prune the empty ones."""
+        p = self.params
+        Z, valid = grid
+        k = int(p.pixel_stride)
+        o = k // 2
+        # Nearest depth around each sampled pixel: a Gaussian counts as seen through only if
+        # the whole 3x3 neighbourhood of samples lies behind it (robust at silhouettes).
+        from scipy.ndimage import minimum_filter
+        Zn = minimum_filter(np.where(valid, Z, np.inf), size=3, mode='nearest')
+        seen = 0
+        masks = []
+        layers = [('fused', self.s['mean'], self.s['lo'])]
+        if self.prior is not None:
+            layers.insert(0, ('prior', self.prior.means, self.prior.opacity_logits))
+        hit = np.zeros(len(self.s['keys']), bool)
+        hit[hit_idx] = True
+        for name, means, lo in layers:
+            if len(means) == 0:
+                masks.append(np.zeros(0, bool))
+                continue
+            pc = (means - t) @ R  # world -> camera
+            zc = pc[:, 2]
+            with np.errstate(invalid='ignore', divide='ignore'):
+                uu = np.rint((camera.fx * pc[:, 0] / zc + camera.cx - o) / k).astype(np.int64)
+                vv = np.rint((camera.fy * pc[:, 1] / zc + camera.cy - o) / k).astype(np.int64)
+            inside = (zc > p.min_depth) & (uu >= 0) & (uu < Z.shape[1]) & (vv >= 0) & (vv < Z.shape[0])
+            if name == 'fused':
+                inside &= ~hit
+            ii = np.nonzero(inside)[0]
+            zi, zmin = zc[ii], Zn[vv[ii], uu[ii]]
+            ok = valid[vv[ii], uu[ii]] & np.isfinite(zmin)
+            margin = p.free_space_margin * p.voxel_size + 3.0 * p.sigma_z(zmin)
+            thr = ii[ok & (zmin > zi + margin)]
+            lo[thr] = np.maximum(lo[thr] - p.log_odds_miss, p.log_odds_min)
+            seen += len(thr)
+            masks.append(lo < p.prune_log_odds)
+        pruned = 0
+        if self.prior is not None:
+            gone = masks[0]
+            if gone.any():
+                self.prior = self.prior.subset(~gone)
+                pruned += int(gone.sum())
+            self.prior.invalidate()
+        gone = masks[-1]
+        if gone.any():
+            self._remove(gone)
+            pruned += int(gone.sum())
+        return seen, pruned
+
+    def _remove(self, mask: np.ndarray) -> None:
+        keep = ~mask
+        for k in self.s:
+            self.s[k] = self.s[k][keep]
+        self._resort()
+
+    def _enforce_budget(self) -> int:
+        p = self.params
+        room = p.max_gaussians - (0 if self.prior is None else len(self.prior))
+        extra = len(self.s['keys']) - max(room, 0)
+        if extra <= 0:
+            return 0
+        # Weakest evidence first: accumulated weight times occupancy probability.
+        score = self.s['w'] / (1.0 + np.exp(-self.s['lo']))
+        drop = np.zeros(len(score), bool)
+        drop[np.argpartition(score, extra - 1)[:extra]] = True
+        self._remove(drop)
+        return int(extra)
+
+    def _accumulate_information(self, camera, T):
+        try:
+            from semsafe_ros.render.information import SensorNoise, position_information
+        except ImportError:
+            if not self._info_warned:
+                log.warning('semsafe_ros.render.information is not available: H_i not accumulated')
+                self._info_warned = True
+            return
+        p = self.params
+        noise = self.noise if self.noise is not None else SensorNoise()
+        cam = camera.scaled(p.info_width, p.info_height)
+        gmap = self.map
+        rows = self._in_view(gmap, camera, T)  # cheap frustum cull before the torch model
+        if len(rows) == 0:
+            return
+        H = np.asarray(position_information(gmap.subset(rows), cam, T, noise), dtype=np.float64)
+        npri = 0 if self.prior is None else len(self.prior)
+        pri, fus = rows < npri, rows >= npri
+        if pri.any():
+            self.prior.info[rows[pri]] += H[pri]
+        self.s['info'][self._map_rows[rows[fus] - npri]] += H[fus]
+        self._map = None
+
+    def _in_view(self, gmap: GaussianMap, camera, T) -> np.ndarray:
+        """Rows of ``gmap`` whose 3-sigma extent can reach the image (in front of the camera)."""
+        R, t = T[:3, :3], T[:3, 3]
+        pc = (gmap.means - t) @ R
+        z = pc[:, 2]
+        r = 3.0 * gmap.scales.max(axis=1)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            u = camera.fx * pc[:, 0] / z + camera.cx
+            v = camera.fy * pc[:, 1] / z + camera.cy
+            ru, rv = camera.fx * r / z, camera.fy * r / z
+            ok = (z > 0.05) & (u + ru >= -0.5) & (u - ru <= camera.width - 0.5) \
+                & (v + rv >= -0.5) & (v - rv <= camera.height - 0.5)
+        return np.nonzero(ok)[0]
+
+    # ---- export ------------------------------------------------------------
+    def _export(self, rows: np.ndarray) -> GaussianMap:
+        p = self.params
+        s = {k: v[rows] for k, v in self.s.items()}
+        n = len(rows)
+        if n == 0:
+            g = GaussianMap.empty()
+            g.info = np.zeros((0, 3, 3))
+            g.normals = np.zeros((0, 3))
+            return g
+        C = s['m2'] / s['w'][:, None, None]
+        evals, evecs = np.linalg.eigh(C)
+        nrm = s['nsum'].copy()
+        nl = np.linalg.norm(nrm, axis=1)
+        weak = nl < 1e-9 * np.maximum(s['w'], 1e-12)
+        nrm[weak] = evecs[weak, :, 0]  # no image normal: flattest direction of the points
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+        t1, t2 = _orthonormal_tangents(nrm)
+        # Principal axes of the points' spread within the tangent plane.
+        a = np.einsum('ni,nij,nj->n', t1, C, t1)
+        b = np.einsum('ni,nij,nj->n', t1, C, t2)
+        c = np.einsum('ni,nij,nj->n', t2, C, t2)
+        th = 0.5 * np.arctan2(2 * b, a - c)
+        ct, st = np.cos(th)[:, None], np.sin(th)[:, None]
+        e1, e2 = ct * t1 + st * t2, -st * t1 + ct * t2
+        half = 0.5 * (a + c)
+        rad = np.sqrt(np.square(0.5 * (a - c)) + b * b)
+        var1, var2 = np.maximum(half + rad, 0), np.maximum(half - rad, 0)
+        foot = p.footprint_scale * s['foot']
+        cap = p.voxel_size
+        s1 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var1), foot), 1e-4, cap)
+        s2 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var2), foot), 1e-4, cap)
+        s3 = np.maximum(p.thickness_ratio * np.minimum(s1, s2), p.min_thickness)
+        Rm = np.stack([e1, e2, nrm], axis=2)  # columns: tangent, tangent, normal (right-handed)
+        return GaussianMap(means=s['mean'].copy(), quats=rotmat_to_quat(Rm),
+                           log_scales=np.log(np.stack([s1, s2, s3], 1)),
+                           opacity_logits=s['lo'].copy(),
+                           f_dc=(np.clip(s['rgb'], 0, 1) - 0.5) / SH_C0,
+                           normals=nrm, info=s['info'].copy())
