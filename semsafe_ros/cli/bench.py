@@ -9,6 +9,7 @@ import importlib
 
 BENCHMARKS = {
     'barrier': 'semsafe_ros.bench.barrier',
+    'qp': 'semsafe_ros.bench.qp',
 }
 
 
