@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty
+from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty, quat_to_rotmat, sigmoid
 
 from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
@@ -108,16 +108,34 @@ def _as_points(P) -> np.ndarray:
 
 def gaussian_rows(gmap: GaussianMap, rows: np.ndarray, params: BarrierParams):
     """Per-Gaussian quantities the barrier needs for the given map rows:
-    (means, total covariance in SYM6 order, kappa, smax bound)."""
-    sub = gmap.subset(rows) if len(rows) != len(gmap) else gmap
-    cov = sub.geometric_covariance() + sub.position_covariance(params.uncertainty)
-    s6 = sym6(cov)
-    kappa = sub.kappa_or_ones()
+    (means, total covariance Sigma_geo + Sigma_pos in SYM6 order, kappa, smax bound).
+    Computed from the rows alone (no full-map temporaries), so updates stay cheap."""
+    rows = np.asarray(rows, dtype=np.int64)
+    means = gmap.means[rows]
+    R = quat_to_rotmat(gmap.quats[rows])
+    ls = gmap.log_scales[rows]
+    s2 = np.exp(2.0 * ls)
+    RS = R * s2[:, None, :]
+    # Sigma_geo = R diag(s^2) R^T, straight into the 6 unique entries
+    s6 = np.stack([np.einsum('nj,nj->n', RS[:, a, :], R[:, b, :]) for a, b in SYM6], axis=1)
+    unc = params.uncertainty
+    if gmap.info is None:
+        tr_pos = np.full(len(rows), 3.0 * unc.prior_var)
+        if unc.prior_var:
+            s6[:, :3] += unc.prior_var
+    else:
+        pos = unc.noise_var * np.linalg.inv(gmap.info[rows] + unc.reg * np.eye(3))
+        s6 += sym6(pos)
+        tr_pos = np.trace(pos, axis1=1, axis2=2)
+    kappa = np.ones(len(rows)) if gmap.kappa is None else gmap.kappa[rows]
     if len(kappa) and not (kappa > 0).all():
         raise ValueError('GaussianMap.kappa must be > 0 (smaller = more hazardous)')
-    tr_pos = np.trace(sub.position_covariance(params.uncertainty), axis1=1, axis2=2)
-    smax = smax_bound(sub.scales.max(axis=1) if len(sub) else np.zeros(0), tr_pos)
-    return sub.means, s6, np.asarray(kappa, dtype=np.float64), smax
+    smax = smax_bound(np.exp(ls.max(axis=1)) if len(rows) else np.zeros(0), tr_pos)
+    return means, s6, np.asarray(kappa, dtype=np.float64), smax
+
+
+def _opaque(gmap: GaussianMap, rows: np.ndarray, opacity_min: float) -> np.ndarray:
+    return sigmoid(gmap.opacity_logits[rows]) >= opacity_min
 
 
 class SafetyBarrier:
@@ -154,7 +172,7 @@ class SafetyBarrier:
         if n < n_old:
             self._build(gmap)
             return
-        opaque = gmap.opacity_mask(self.params.opacity_min)
+        omin = self.params.opacity_min
         if changed is not None:
             changed = np.asarray(changed)
             if changed.dtype == bool:
@@ -178,10 +196,11 @@ class SafetyBarrier:
                 means, s6, kappa, smax = gaussian_rows(gmap, ch, self.params)
                 if not np.isfinite(means).all() or not np.isfinite(s6).all():
                     raise ValueError('update: changed Gaussians have non-finite values')
-                idx.modify(slots[have], means, s6, kappa, smax, opaque[ch])
+                idx.modify(slots[have], means, s6, kappa, smax, _opaque(gmap, ch, omin))
             # previously filtered rows that now count are indexed like new ones
-            fresh = np.concatenate([changed[~have & opaque[changed]], fresh])
-        fresh = fresh[opaque[fresh]]
+            back = changed[~have]
+            fresh = np.concatenate([back[_opaque(gmap, back, omin)], fresh])
+        fresh = fresh[_opaque(gmap, fresh, omin)]
         if len(fresh):
             means, s6, kappa, smax = gaussian_rows(gmap, fresh, self.params)
             if not (np.isfinite(means).all() and np.isfinite(s6).all()):

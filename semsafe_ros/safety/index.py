@@ -417,24 +417,32 @@ class CellIndex:
         self.cell_block = np.concatenate([self.cell_block, np.full(m, -1, np.int64)])
 
     def _widen(self, cells, means, rad, kappa):
-        np.minimum.at(self.lo, cells, means)
-        np.maximum.at(self.hi, cells, means)
-        np.minimum.at(self.lo_in, cells, means - rad[:, None])
-        np.maximum.at(self.hi_in, cells, means + rad[:, None])
-        np.maximum.at(self.rmax, cells, rad)
-        np.minimum.at(self.kmin, cells, kappa)
-        np.maximum.at(self.kmax, cells, kappa)
-        blk = self.cell_block[cells]
+        """Grow the bounds of ``cells`` (and their blocks) to cover the given members."""
+        o = np.argsort(cells, kind='stable')
+        cs = cells[o]
+        first = np.ones(len(cs), bool)
+        first[1:] = cs[1:] != cs[:-1]
+        st = np.nonzero(first)[0]
+        uc = cs[st]
+        mu, rd, kp = means[o], rad[o], kappa[o]
+        groups = (('lo', np.minimum, mu), ('hi', np.maximum, mu),
+                  ('lo_in', np.minimum, mu - rd[:, None]), ('hi_in', np.maximum, mu + rd[:, None]),
+                  ('rmax', np.maximum, rd), ('kmin', np.minimum, kp), ('kmax', np.maximum, kp))
+        red = {name: fn.reduceat(v, st, axis=0) for name, fn, v in groups}
+        for name, fn, _ in groups:
+            arr = getattr(self, name)
+            arr[uc] = fn(arr[uc], red[name])
+        blk = self.cell_block[uc]
         inb = blk >= 0
-        if inb.any():
-            b, mu, rd, kp = blk[inb], means[inb], rad[inb], kappa[inb]
-            np.minimum.at(self.b_lo, b, mu)
-            np.maximum.at(self.b_hi, b, mu)
-            np.minimum.at(self.b_lo_in, b, mu - rd[:, None])
-            np.maximum.at(self.b_hi_in, b, mu + rd[:, None])
-            np.maximum.at(self.b_rmax, b, rd)
-            np.minimum.at(self.b_kmin, b, kp)
-            np.maximum.at(self.b_kmax, b, kp)
+        if inb.any():   # cells sorted by id, so blocks (contiguous cell ranges) come sorted too
+            b = blk[inb]
+            bfirst = np.ones(len(b), bool)
+            bfirst[1:] = b[1:] != b[:-1]
+            bst = np.nonzero(bfirst)[0]
+            ub = b[bst]
+            for name, fn, _ in groups:
+                arr = getattr(self, 'b_' + name)
+                arr[ub] = fn(arr[ub], fn.reduceat(red[name][inb], bst, axis=0))
 
     def append(self, means, s6, kappa, smax, src, n_src: int) -> None:
         """Index new rows; rebuilds when the delta segment outgrows a quarter of the main one."""
@@ -473,10 +481,9 @@ class CellIndex:
         for name, _, _ in _Store.FIELDS:
             arr = getattr(st, name)
             arr[..., d0:] = arr[..., d0:][..., order]
-        dcell = st.cell[d0:]
-        ids = np.arange(self.n_cells)
-        self.delta_start = d0 + np.searchsorted(dcell, ids, 'left')
-        self.delta_end = d0 + np.searchsorted(dcell, ids, 'right')
+        counts = np.bincount(st.cell[d0:], minlength=self.n_cells)
+        self.delta_end = d0 + np.cumsum(counts)
+        self.delta_start = self.delta_end - counts
         self.slot_of[st.src[d0:]] = np.arange(d0, st.n)
         self.n_alive += k
         self._refresh_derived()
