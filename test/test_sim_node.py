@@ -108,7 +108,9 @@ def test_node_trajectory_equals_in_process(tmp_path):
             np.testing.assert_array_equal(depth[k], w.observe().depth)
         if k < STEPS:
             speed, steer = _policy(s)
-            w.step_drive(DriveCommand(float(np.float32(speed)), float(np.float32(steer))))
+            w.step_drive(DriveCommand(speed=float(np.float32(speed)), acceleration=0.0,
+                                      steering_angle=float(np.float32(steer)),
+                                      steering_angle_velocity=0.0))
     traj_node = np.array([got[k] for k in range(STEPS + 1)])
     traj_ref = np.array([ref[k] for k in range(STEPS + 1)])
     np.testing.assert_array_equal(traj_node, traj_ref)

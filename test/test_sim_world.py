@@ -53,12 +53,13 @@ def test_drive_command_with_acceleration_recovers_the_qp_input():
     w = World(s, Ackermann(z=0.2), np.array([0.0, 0.0, 0.0, 0.4]), with_camera=False)
     a, delta = -0.8, 0.2
     u = w.drive_to_input(DriveCommand(speed=0.4 + a * w.cfg.dt, steering_angle=delta,
-                                      acceleration=abs(a)))
+                                      acceleration=abs(a), steering_angle_velocity=0.0))
     np.testing.assert_allclose(u, [a, math.tan(delta)])
-    w.step_drive(DriveCommand(float('nan'), 0.0))               # broken command: no actuation
+    w.step_drive(DriveCommand(float('nan'), 0.0, 0.0, 0.0))               # broken command: no actuation
     assert np.isfinite(w.x).all()
     with pytest.raises(ValueError):
-        World(s, DoubleIntegrator(), np.zeros(6), with_camera=False).drive_to_input(DriveCommand())
+        World(s, DoubleIntegrator(), np.zeros(6), with_camera=False).drive_to_input(
+            DriveCommand(0.0, 0.0, 0.0, 0.0))
 
 
 def test_driving_into_the_wall_is_recorded_as_collision():
@@ -111,3 +112,14 @@ def test_bad_initial_state_is_a_clear_error():
         World(_box_scene(), Unicycle(), np.zeros(4), with_camera=False)
     with pytest.raises(ValueError, match='initial state'):
         World(_box_scene(), Unicycle(), np.array([0.0, np.nan, 0.0]), with_camera=False)
+
+
+def test_drive_commands_from_the_control_core_are_realised():
+    """The controller's ackermann_drive() encoding, through the sim's actuator, gives back u."""
+    from semsafe_ros.control.actuation import ackermann_drive
+    s = _box_scene()
+    dyn = Ackermann(z=0.2)
+    w = World(s, dyn, np.array([0.0, 0.0, 0.0, 0.5]), with_camera=False)
+    for u in ([0.5, 0.1], [-1.5, -0.3], [0.0, 0.2]):
+        cmd = ackermann_drive(dyn, w.x, np.array(u), w.cfg.dt)
+        np.testing.assert_allclose(w.drive_to_input(cmd), u, atol=1e-9)

@@ -152,7 +152,9 @@ class SimRobotNode(Node):
     def on_drive(self, msg):
         from semsafe_ros.sim.world import DriveCommand
         d = msg.drive
-        cmd = DriveCommand(d.speed, d.steering_angle, d.acceleration, d.steering_angle_velocity)
+        cmd = DriveCommand(speed=d.speed, acceleration=d.acceleration,
+                           steering_angle=d.steering_angle,
+                           steering_angle_velocity=d.steering_angle_velocity)
         try:
             self._accept(self.world.drive_to_input(cmd), msg.header.stamp)
         except ValueError as e:

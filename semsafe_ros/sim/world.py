@@ -16,8 +16,9 @@ frame-indexed noise, so the same seed gives the same images whether the world
 is driven in-process (:func:`run_episode`) or by the ``sim_robot`` node.
 
 Commands: the dynamics input ``u`` (:meth:`World.step`), or an Ackermann drive
-command (speed, steering angle, acceleration, steering-angle velocity,
-:meth:`World.step_drive`) as ``ackermann_msgs/AckermannDrive`` carries it.
+command (:class:`semsafe_ros.control.actuation.DriveCommand`: speed,
+acceleration, steering angle, steering-angle velocity, as
+``ackermann_msgs/AckermannDrive`` carries them; :meth:`World.step_drive`).
 """
 from __future__ import annotations
 
@@ -29,21 +30,12 @@ from typing import Callable, List, Optional
 
 import numpy as np
 
+from semsafe_ros.control.actuation import DriveCommand  # noqa: F401 (the drive command type)
 from semsafe_ros.control.dynamics import Ackermann, DoubleIntegrator, Dynamics, Unicycle
 
 from .collision import Contact, MeshCollision, RobotBody, SplatCollision
 from .scenes import Scene
 from .sensors import CameraIntrinsics, CameraMount, DepthNoise, Frame, RaycastCamera, pose_matrix
-
-
-@dataclass
-class DriveCommand:
-    """What ``ackermann_msgs/AckermannDrive`` carries (speed [m/s], angles [rad])."""
-
-    speed: float = 0.0
-    steering_angle: float = 0.0
-    acceleration: float = 0.0             # magnitude used to reach ``speed``; 0 = as hard as allowed
-    steering_angle_velocity: float = 0.0  # 0 = as fast as the servo allows
 
 
 @dataclass
