@@ -72,7 +72,8 @@ class PerGaussianCBF:
             q = ay / den
             F = np.einsum('ni,ni->n', q, q) - 1.0
             dF = -2.0 * np.einsum('ni,ni->n', q * q, 1.0 / den)
-            t = np.maximum(t - F / dF, 0.0)
+            step = np.divide(F, dF, out=np.zeros_like(F), where=dF < 0.0)  # dF = 0 at a centre
+            t = np.maximum(t - step, 0.0)
         x = a2 * y / (a2 + t[:, None])
         diff = y - x
         d = np.sqrt(np.einsum('ni,ni->n', diff, diff))
