@@ -55,6 +55,8 @@ class Settings:
     k2: float = 2.0
     clearance_horizon: float = 0.5  # ground-truth clearances beyond this read as this
     workers: int = 1
+    deadlock_speed: float = 1e-3   # a trial at rest this long is stopped (see run_trial)
+    deadlock_steps: int = 20
     goal_tolerance: float = 0.05
     seed: int = 0
     cli: str = ''
@@ -100,7 +102,8 @@ def _scene_map(size: int, seed: int):
 
 def run_trial(method, filt, world, goal, s: Settings, pd, dyn) -> Trial:
     x_hist, dev, times, fallbacks = [world.dyn.position(world.x)], [], [], 0
-    for _ in range(s.steps):
+    still = 0
+    for step in range(s.steps):
         x = world.x
         u_ref = pd(dyn, x, goal)
         t0 = time.perf_counter()
@@ -112,6 +115,12 @@ def run_trial(method, filt, world, goal, s: Settings, pd, dyn) -> Trial:
         p = world.dyn.position(rec.x)
         x_hist.append(p)
         if np.linalg.norm(p - goal) < s.goal_tolerance and np.linalg.norm(rec.x[3:6]) < 0.05:
+            break
+        # Deadlock (at rest, filter holding it there): the rest of the horizon would repeat
+        # this step, so stop and count the remaining steps at this state's deviation.
+        still = still + 1 if np.linalg.norm(rec.x[3:6]) < s.deadlock_speed else 0
+        if still >= s.deadlock_steps:
+            dev += [dev[-1]] * (s.steps - step - 1)
             break
     path = np.array(x_hist)
     clear = min(r.contact.clearance for r in world.history)
@@ -202,17 +211,34 @@ def run(s: Settings, out_dir, progress=print) -> dict:
                 trials += res
                 progress(f'{NAME}: task {i + 1}/{len(tasks)} ({res[0].size} Gaussians, '
                          f'{res[0].method}) done at {time.perf_counter() - t0:.0f} s')
+                _partial(out, s, trials, i + 1, len(tasks))
     else:
         for i, task in enumerate(tasks):
             trials += _run_task(task)
             progress(f'{NAME}: task {i + 1}/{len(tasks)} ({task[1]} Gaussians, {task[2]}) '
                      f'done at {time.perf_counter() - t0:.0f} s')
+            _partial(out, s, trials, i + 1, len(tasks))
     scenes = {}
     for size in s.sizes:
         gmap = _scene_map(size, s.seed)
         scenes[size] = (gmap,) + circle_pairs(gmap, s.trials, s.circle_margin, s.seed)
 
-    # ---- table -----------------------------------------------------------
+    table, results = _table(s, trials)
+    _figures(out, s, scenes, trials, results)
+    notes = (f'Ground truth: robot ball of radius {s.robot_radius} against every Gaussian\'s '
+             f'{s.k_sigma:g}-sigma ellipsoid with opacity >= {s.opacity_min} (full resolution). '
+             f'The per-Gaussian baseline keeps its own {s.baseline_sigma:g}-sigma ellipsoids. '
+             'Clearance = distance to the nearest ground-truth ellipsoid minus the robot radius. '
+             'Time per step = the safety filter alone (barrier + QP), median over all steps. '
+             f'A trial ends at the goal, or at a deadlock (speed < {s.deadlock_speed:g} for '
+             f'{s.deadlock_steps} steps; the remaining steps of the {s.steps}-step horizon count '
+             'at the deadlock\'s deviation).')
+    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(s).items()}
+    return out.finish('Safety barrier against the per-Gaussian baseline (paper Table I)',
+                      settings, table, results, notes)
+
+
+def _table(s: Settings, trials):
     rows, results = [], []
     for size in s.sizes:
         for name in [f'ours c={c:.2f}' for c in s.cs] + ['per-Gaussian']:
@@ -234,15 +260,13 @@ def run(s: Settings, out_dir, progress=print) -> dict:
     table = markdown_table(['scene', 'method', 'trials', 'safety rate', 'time/step [ms]',
                             'min clearance (mean)', 'min clearance (worst)',
                             'mean abs(u - u_ref)', 'goal progress', 'fallback steps'], rows)
-    _figures(out, s, scenes, trials, results)
-    notes = (f'Ground truth: robot ball of radius {s.robot_radius} against every Gaussian\'s '
-             f'{s.k_sigma:g}-sigma ellipsoid with opacity >= {s.opacity_min} (full resolution). '
-             f'The per-Gaussian baseline keeps its own {s.baseline_sigma:g}-sigma ellipsoids. '
-             'Clearance = distance to the nearest ground-truth ellipsoid minus the robot radius. '
-             'Time per step = the safety filter alone (barrier + QP), median over all steps.')
-    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(s).items()}
-    return out.finish('Safety barrier against the per-Gaussian baseline (paper Table I)',
-                      settings, table, results, notes)
+    return table, results
+
+
+def _partial(out: Output, s: Settings, trials, done: int, total: int):
+    """Write the table so far (a long run that is stopped still leaves its numbers)."""
+    table, _ = _table(s, trials)
+    (out.dir / 'partial.md').write_text(f'Partial: {done}/{total} tasks done\n\n' + table)
 
 
 def _figures(out: Output, s: Settings, scenes, trials, results):
