@@ -186,3 +186,15 @@ def test_check_failure_is_caught(monkeypatch):
     ctl._solver = Liar()
     r = ctl.step(np.zeros(3), np.array([0.5, 0.0]), safety)
     assert r.status == CHECK_FAILED and r.fallback_used and r.u[0] == 0.0
+
+
+def test_map_without_obstacles_passes_the_reference_through_the_box():
+    # SafetyBarrier on an empty map: h = +inf, zero gradient and Hessian.
+    for dyn, x in [(DoubleIntegrator(), np.zeros(6)), (Unicycle(), np.zeros(3)), (Ackermann(), np.r_[0, 0, 0, 0.5])]:
+        ctl = CbfQpController(dyn)
+        u_ref = np.full(dyn.m, 0.3)
+        r = ctl.step(x, u_ref, (np.inf, np.zeros(3), np.zeros((3, 3))))
+        assert r.status == SOLVED and r.ok and np.allclose(r.u, u_ref, atol=1e-5) and 'safety' not in r.active
+        # -inf (or +inf with a gradient) is not a valid barrier: safe stop.
+        assert ctl.step(x, u_ref, (-np.inf, np.zeros(3), np.zeros((3, 3)))).status == NAN_INPUT
+        assert ctl.step(x, u_ref, (np.inf, np.ones(3), np.zeros((3, 3)))).status == NAN_INPUT

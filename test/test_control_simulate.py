@@ -73,3 +73,15 @@ def test_forward_invariance_on_plant(plant_ply, name):
         assert rho.min() >= m['min_h_s'] - 1e-9
         progress.append(m['goal_progress'])
     assert np.mean(progress) > 0.7, progress
+
+
+def test_simulate_on_an_empty_map_drives_to_the_goal(tmp_path, capsys):
+    from semsafe_ros.map import GaussianMap, write_ply
+    path = tmp_path / 'empty.ply'
+    write_ply(path, GaussianMap.empty())
+    rc = main(['simulate', '--dynamics', 'ackermann', '--map', str(path), '--start', '0,0,0,0',
+               '--goal', '1,0,0', '--steps', '400', '--json'])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res['min_h_s'] is None and res['min_rho'] is None      # no obstacle: +inf -> null
+    assert res['qp_failures'] == 0 and res['goal_progress'] > 0.95

@@ -150,7 +150,9 @@ def run(args):
     if args.trajectory_out:
         _write_csv(args.trajectory_out, dyn, log, rho)
     if args.json:
-        print(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}))
+        # Strict JSON: NaN (nothing measured) and inf (no obstacle in the map) become null.
+        print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                          for k, v in out.items()}))
     else:
         for k, v in out.items():
             print(f'{k:>20}: {v}')

@@ -158,10 +158,15 @@ class CbfQpController:
         if x.shape != (self.dyn.n,) or u_ref.shape != (m,):
             raise ValueError(f'{self.dyn.name}: expected x of shape ({self.dyn.n},) and u_ref of '
                              f'shape ({m},), got {x.shape} and {u_ref.shape}')
-        if not _finite(x, u_ref, h, grad, hess, h_p, grad_p):
+        # h = +inf with zero derivatives is the barrier of a map without obstacles: no row.
+        no_obstacle = h == math.inf and _finite(grad, hess) and not np.any(grad) and not np.any(hess)
+        if not _finite(x, u_ref, None if no_obstacle else h, grad, hess, h_p, grad_p):
             return self._fallback(x, grad, NAN_INPUT, u_ref, h, h_p, t0, stop=True)
 
-        a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
+        if no_obstacle:
+            a_s, b_s = np.zeros(m), -1.0
+        else:
+            a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
         lo, hi = self.dyn.input_bounds(x)
         # Best achievable a_s . u over the box: if it is short of b_s no input keeps the row.
         best = float(np.sum(np.maximum(a_s * lo, a_s * hi)))
