@@ -224,3 +224,18 @@ def test_incremental_update_matches_a_rebuild(plant_map):
         np.testing.assert_allclose(bar.evaluate(p, exact=True).grad, e.grad, atol=1e-9)
     with pytest.raises(ValueError):
         bar.update(edited, changed=np.array([n + 5]))
+
+
+def test_torch_exact_matches_numpy_on_plant(plant_map, plant_barrier):
+    pytest.importorskip('torch')
+    from semsafe_ros.safety.barrier_torch import TorchBarrier
+    tb = TorchBarrier(plant_barrier)          # CUDA when present, else CPU
+    for p in plant_queries(plant_map, 2, seed=4):
+        ex = plant_barrier.evaluate(p, exact=True)
+        tv = tb.evaluate(p)
+        assert tv['h_s'] == pytest.approx(ex.h_s, abs=1e-10)
+        assert tv['min_rho'] == pytest.approx(ex.min_rho, abs=1e-12)
+        assert tv['bound_low'] <= tv['h_s']
+        np.testing.assert_allclose(tv['grad'], ex.grad, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(tv['hessian'], ex.hessian, rtol=1e-6,
+                                   atol=1e-7 * max(1.0, np.abs(ex.hessian).max()))

@@ -40,7 +40,12 @@ def softmin_barrier(p, means, s6, kappa, c_eps, robot_radius, beta):
 
 
 class TorchBarrier:
-    """Exact barrier over the live rows of a SafetyBarrier's index, on a torch device."""
+    """Exact barrier over the live rows of a SafetyBarrier's index, on a torch device.
+
+    Same certificate as the numpy exact path: every rho_i is computed, exponentials
+    only within (40 + log n)/beta of the minimum (the rest is below double precision
+    and bounded in ``bound_low``), derivative terms with weight below 1e-14 dropped.
+    """
 
     def __init__(self, barrier, device: str | None = None, dtype=torch.float64):
         self.device = torch.device(device or default_device())
@@ -52,65 +57,84 @@ class TorchBarrier:
         alive = np.isfinite(st.logw)
         to = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype,  # noqa: E731
                                        device=self.device)
-        self.means = to(st.means[:, alive].T)
-        self.s6 = to(st.s6[:, alive].T)
-        self.kappa = to(st.kappa[alive])
+        self.means = to(st.means[:, alive])       # (3, n) column layout, like the numpy store
+        self.s6 = to(st.s6[:, alive])             # (6, n)
+        kap = st.kappa[alive]
+        self.kappa = None if (len(kap) == 0 or np.all(kap == 1.0)) else to(kap)
         self.total = int(alive.sum())
 
     def synchronize(self):
         if self.device.type == 'cuda':
             torch.cuda.synchronize(self.device)
 
+    def _rho(self, r, S, kappa):
+        t = (r * r).sum(dim=0)
+        q = (S[0] * r[0] * r[0] + S[1] * r[1] * r[1] + S[2] * r[2] * r[2]
+             + 2.0 * (S[3] * r[0] * r[1] + S[4] * r[0] * r[2] + S[5] * r[1] * r[2]))
+        rho = torch.sqrt(t) - self.c_eps * torch.sqrt((q / t).clamp_min(S2_FLOOR)) \
+            - self.robot_radius
+        return rho if kappa is None else rho * kappa
+
     @torch.no_grad()
     def evaluate(self, p) -> dict:
-        """h_s, grad (3,), hessian (3,3), min_rho at one position (numpy outputs)."""
+        """h_s, grad (3,), hessian (3,3), min_rho, bound_low at one position (numpy outputs)."""
         p = np.asarray(p, dtype=np.float64).reshape(3)
         if not np.isfinite(p).all():
             raise ValueError('query position contains NaN or inf')
         if self.total == 0:
             return {'h_s': np.inf, 'grad': np.zeros(3), 'hessian': np.zeros((3, 3)),
-                    'min_rho': np.inf}
+                    'min_rho': np.inf, 'bound_low': np.inf}
         beta, c = self.beta, self.c_eps
         pt = torch.as_tensor(p, dtype=self.dtype, device=self.device)
-        r = pt[None, :] - self.means
-        t = (r * r).sum(dim=1)
+        r = pt[:, None] - self.means
+        t = (r * r).sum(dim=0)
         close = t < M_FLOOR * M_FLOOR
         if bool(close.any()):
-            r = torch.where(close[:, None], torch.tensor([M_FLOOR, 0.0, 0.0], dtype=self.dtype,
-                                                         device=self.device), r)
-            t = torch.where(close, torch.full_like(t, M_FLOOR * M_FLOOR), t)
-        S = self.s6
-        u = torch.stack([S[:, 0] * r[:, 0] + S[:, 3] * r[:, 1] + S[:, 4] * r[:, 2],
-                         S[:, 3] * r[:, 0] + S[:, 1] * r[:, 1] + S[:, 5] * r[:, 2],
-                         S[:, 4] * r[:, 0] + S[:, 5] * r[:, 1] + S[:, 2] * r[:, 2]], dim=1)
-        f = (r * u).sum(dim=1) / t
+            fix = torch.tensor([[M_FLOOR], [0.0], [0.0]], dtype=self.dtype, device=self.device)
+            r = torch.where(close[None, :], fix, r)
+        rho = self._rho(r, self.s6, self.kappa)
+        n = rho.numel()
+        mn = rho.min()
+        cut_z = 40.0 + float(np.log(n))
+        near = torch.nonzero(rho <= mn + cut_z / beta).squeeze(1)
+        e = torch.exp((mn - rho[near]) * beta)
+        Ssum = e.sum()
+        h = mn - torch.log(Ssum) / beta
+        far = n - near.numel()
+        low = h
+        if far:
+            log_s = -beta * mn + torch.log(Ssum)
+            low = -torch.logaddexp(log_s, torch.as_tensor(np.log(far) - cut_z, dtype=self.dtype,
+                                                          device=self.device) - beta * mn) / beta
+        sel = e > 1e-14
+        idx = near[sel]
+        w = e[sel] / Ssum
+        r = r[:, idx]
+        Sk = self.s6[:, idx]
+        kap = 1.0 if self.kappa is None else self.kappa[idx]
+        t = (r * r).sum(dim=0)
+        u = torch.stack([Sk[0] * r[0] + Sk[3] * r[1] + Sk[4] * r[2],
+                         Sk[3] * r[0] + Sk[1] * r[1] + Sk[5] * r[2],
+                         Sk[4] * r[0] + Sk[5] * r[1] + Sk[2] * r[2]])
+        f = (r * u).sum(dim=0) / t
         flat = f < S2_FLOOR
         s = torch.sqrt(f.clamp_min(S2_FLOOR))
         m = torch.sqrt(t)
-        rho = self.kappa * (m - c * s - self.robot_radius)
-        z = -beta * rho
-        zmax = z.max()
-        e = torch.exp(z - zmax)
-        Ssum = e.sum()
-        h = -(zmax + torch.log(Ssum)) / beta
-        keep = e > 1e-30
-        r, u, f, s, m, t, kap, Sk = r[keep], u[keep], f[keep], s[keep], m[keep], t[keep], \
-            self.kappa[keep], S[keep]
-        w = e[keep] / Ssum
-        inv_ts = torch.where(flat[keep], torch.zeros_like(s), 1.0 / (t * s))
-        a = u - f[:, None] * r
-        g = kap[:, None] * (r / m[:, None] - (c * inv_ts)[:, None] * a)
-        ri, rj, ai, aj = r[:, _I6], r[:, _J6], a[:, _I6], a[:, _J6]
-        eye6 = torch.tensor([1., 1., 1., 0., 0., 0.], dtype=self.dtype, device=self.device)
-        hm = eye6 / m[:, None] - ri * rj / (m * m * m)[:, None]
-        hs = (Sk - f[:, None] * eye6 - (2.0 / t)[:, None] * (ri * aj + ai * rj)) * inv_ts[:, None] \
-            - ai * aj * (inv_ts / (t * s * s))[:, None]
-        H6 = kap[:, None] * (hm - c * hs)
-        grad = (w[:, None] * g).sum(dim=0)
-        gg6 = g[:, _I6] * g[:, _J6]
-        hs6 = (w[:, None] * (H6 - beta * gg6)).sum(dim=0) + beta * grad[_I6] * grad[_J6]
+        inv_ts = torch.where(flat, torch.zeros_like(s), 1.0 / (t * s))
+        a = u - f[None] * r
+        g = kap * (r / m[None] - (c * inv_ts)[None] * a)
+        ri, rj, ai, aj = r[_I6], r[_J6], a[_I6], a[_J6]
+        eye6 = torch.tensor([1., 1., 1., 0., 0., 0.], dtype=self.dtype,
+                            device=self.device)[:, None]
+        hm = eye6 / m[None] - ri * rj / (m * m * m)[None]
+        hs = (Sk - f[None] * eye6 - (2.0 / t)[None] * (ri * aj + ai * rj)) * inv_ts[None] \
+            - ai * aj * (inv_ts / (t * s * s))[None]
+        H6 = kap * (hm - c * hs)
+        grad = g @ w
+        hs6 = (H6 - beta * g[_I6] * g[_J6]) @ w + beta * grad[_I6] * grad[_J6]
         hess = torch.empty((3, 3), dtype=self.dtype, device=self.device)
         hess[_I6, _J6] = hs6
         hess[_J6, _I6] = hs6
         return {'h_s': float(h), 'grad': grad.cpu().numpy().astype(np.float64),
-                'hessian': hess.cpu().numpy().astype(np.float64), 'min_rho': float(rho.min())}
+                'hessian': hess.cpu().numpy().astype(np.float64), 'min_rho': float(mn),
+                'bound_low': float(low)}
