@@ -127,7 +127,8 @@ def test_no_path_blocked_start_and_unknown_space():
     ring = np.array([[math.cos(a), math.sin(a), 0] for a in np.linspace(0, 2 * math.pi, 400)])
     grid.add(ring, np.ones(400))
     res = AStarPlanner(grid).plan((0.0, 0.0), (1.8, 1.8))
-    assert not res.ok and res.reason == 'no path' and len(res.poses) == 0
+    assert not res.ok and res.reason == "no path" and len(res.poses) == 0
+    assert AStarPlanner(grid).plan((np.nan, 0.0), (1.8, 1.8)).reason == "start or goal not finite"
     # Start inside the inflation: the path leaves toward the nearest free cell.
     res = AStarPlanner(grid).plan((1.0, 0.02), (1.8, 1.8))
     assert res.ok and res.start_moved and np.allclose(res.poses[0, :2], [1.0, 0.02])

@@ -15,7 +15,7 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from .cbf_qp import CbfQpController, QpResult, unpack_safety
-from .dynamics import Ackermann, DoubleIntegrator, Dynamics, Unicycle
+from .dynamics import Ackermann, DoubleIntegrator, Dynamics
 from .nominal import PDGoal, PurePursuit
 from .planner import ReplanningPlanner
 

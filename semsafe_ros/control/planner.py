@@ -248,7 +248,11 @@ class AStarPlanner:
     def plan(self, start_xy, goal_xy) -> PlanResult:
         t0 = time.perf_counter()
         g = self.grid
-        nx, ny = g.nx, g.ny
+        ny = g.ny
+        if not (np.all(np.isfinite(np.asarray(start_xy, float)[:2]))
+                and np.all(np.isfinite(np.asarray(goal_xy, float)[:2]))):
+            return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64),
+                              'start or goal not finite', 0, (time.perf_counter() - t0) * 1e3)
         s_ij, g_ij = g.cell_of(np.asarray(start_xy, float)[:2]), g.cell_of(np.asarray(goal_xy, float)[:2])
         if not (g.inside(s_ij) and g.inside(g_ij)):
             return PlanResult(False, np.zeros((0, 3)), np.zeros((0, 2), np.int64),
