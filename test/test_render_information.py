@@ -171,3 +171,27 @@ def test_plant_information_and_visibility(plant_map):
     assert vis[near].mean() > 2 * vis[far].mean()
     r = render_map(plant_map, cam, T)
     assert np.isclose(vis.sum(), float(r.alpha.sum()), rtol=1e-3)
+
+
+def test_mean_jacobian_is_the_exact_jacobian():
+    from semsafe_ros.render.information import fisher_from_jacobian, mean_jacobian
+    ts = tiny_scene(seed=4)
+    cam = PinholeCamera(20.0, 20.0, 7.5, 5.5, 16, 12)
+    T = look_at([0.05, -0.1, 0.0], [0, 0, 2.0], up=[0, -1, 0])
+    bg = torch.tensor([0.2, 0.3, 0.1], dtype=F64)
+    noise = SensorNoise(depth_alpha_min=0.0)
+    rest = (ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
+    Jd = torch.autograd.functional.jacobian(
+        lambda m: render(m, *rest, cam, T, background=bg).depth, ts['means']).reshape(-1, 6, 3)
+    Jc = torch.autograd.functional.jacobian(
+        lambda m: render(m, *rest, cam, T, background=bg).color, ts['means']).reshape(-1, 3, 6, 3)
+    mj = mean_jacobian(ts, cam, T, noise, background=bg)
+    dense_d = torch.zeros_like(Jd)
+    dense_d[mj.pixel, mj.gaussian] = mj.depth
+    dense_c = torch.zeros_like(Jc)
+    dense_c[mj.pixel, :, mj.gaussian] = mj.color
+    assert Jd.abs().max() > 0.1 and Jc.abs().max() > 0.1
+    assert torch.allclose(dense_d, Jd, atol=1e-10) and torch.allclose(dense_c, Jc, atol=1e-10)
+    # and the full sparse J^T J agrees with the dense autograd one
+    H = fisher_from_jacobian(mj, 6, cam.num_pixels, noise).toarray()
+    assert np.allclose(H, exact_fisher(ts, cam, T, noise, bg).numpy(), rtol=1e-9, atol=1e-6)

@@ -62,8 +62,9 @@ def _tensors(gmap_or_tensors, device, dtype):
     return map_tensors(gmap_or_tensors, device, dtype), n
 
 
-def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
-    """Per-pair 3x3 information contributions (P, 3, 3) of one band, in the camera frame.
+def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
+    """Per-pair derivatives of one band, camera frame: d alpha / d p, d colour / d alpha,
+    d depth / d p and the depth weight.
 
     ``per_k`` is the (K, 15) packed per-Gaussian data: colour, camera-frame mean, camera
     covariance (6 unique entries), gathered once per pair."""
@@ -104,14 +105,12 @@ def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise,
     scale = a * bp.unclamped.to(a.dtype)                  # d alpha/dq = -alpha/2, dq = -2(Jtv + u)
     dalpha = torch.stack([t0 + u0, t1 + u1, t2 + u2], dim=1) * scale[:, None]   # (P, 3)
 
-    H = torch.zeros(k.shape[0], 3, 3, dtype=a.dtype, device=a.device)
+    out = {'dalpha': dalpha}
     if noise.use_color:
         # every channel's gradient is (dC_c/d alpha) d alpha / dp: one rank-1 term
         Cw = segment_sum(w[:, None] * c, seg, S)
         Sc = Cw[seg] - segment_cumsum(w[:, None] * c, seg, first)
-        dC_da = T[:, None] * (c - bg) - (Sc - bg * S1[:, None]) * inv1ma[:, None]  # (P, 3)
-        sc = (dC_da * dC_da).sum(1) / noise.color_sigma ** 2
-        H = H + sc[:, None, None] * (dalpha[:, :, None] * dalpha[:, None, :])
+        out['dC_da'] = T[:, None] * (c - bg) - (Sc - bg * S1[:, None]) * inv1ma[:, None]  # (P, 3)
     if noise.use_depth:
         Uz = segment_sum(w * z, seg, S)
         Sz = Uz[seg] - segment_cumsum(w * z, seg, first)
@@ -122,11 +121,97 @@ def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise,
         D = Uz[seg] / Asafe
         dD_da = (dU_da - D * dA_da) / Asafe
         gD = dD_da[:, None] * dalpha
-        gD = gD + torch.stack([torch.zeros_like(z), torch.zeros_like(z), w / Asafe], dim=1)
+        out['gD'] = gD + torch.stack([torch.zeros_like(z), torch.zeros_like(z), w / Asafe], dim=1)
         sig = noise.depth_sigma(D)
-        wd = ok.to(a.dtype) / (sig * sig)
-        H = H + wd[:, None, None] * (gD[:, :, None] * gD[:, None, :])
+        out['depth_weight'] = ok.to(a.dtype) / (sig * sig)   # 1/sigma_z^2 on depth pixels, else 0
+    return out
+
+
+def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
+    """Per-pair 3x3 information contributions (P, 3, 3) of one band, in the camera frame."""
+    g = _band_gradients(proj, bp, camera, noise, bg, per_k)
+    da = g['dalpha']
+    H = torch.zeros(da.shape[0], 3, 3, dtype=da.dtype, device=da.device)
+    if noise.use_color:
+        sc = (g['dC_da'] * g['dC_da']).sum(1) / noise.color_sigma ** 2
+        H = H + sc[:, None, None] * (da[:, :, None] * da[:, None, :])
+    if noise.use_depth:
+        gD = g['gD']
+        H = H + g['depth_weight'][:, None, None] * (gD[:, :, None] * gD[:, None, :])
     return H
+
+
+def _per_k(proj: Projected) -> torch.Tensor:
+    cc = proj.cov_cam
+    return torch.cat([proj.colors, proj.pc, cc[:, 0, 0:3], cc[:, 1, 1:3], cc[:, 2, 2:3]], dim=1)
+
+
+def _bg(background, dt, dev):
+    return (torch.zeros(3, dtype=dt, device=dev) if background is None
+            else torch.as_tensor(background, dtype=dt, device=dev).reshape(3))
+
+
+@dataclass
+class MeanJacobian:
+    """The sparse Jacobian of the rendered depth and colour w.r.t. the means (world frame),
+    one row per composited (pixel, Gaussian) pair: d out_pixel / d mu_gaussian."""
+    gaussian: torch.Tensor       # (P,) input index
+    pixel: torch.Tensor          # (P,) flat pixel index
+    depth: torch.Tensor          # (P, 3) d depth / d mu (0 rows where the pixel has no depth)
+    color: torch.Tensor          # (P, 3, 3) d colour_c / d mu (channel, xyz)
+    depth_weight: torch.Tensor   # (P,) 1 / sigma_z^2 of the pixel's depth (0: not a depth pixel)
+
+
+def mean_jacobian(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
+                  noise: SensorNoise = SensorNoise(), device=None, dtype=torch.float32,
+                  near=0.05, far=50.0, background=None, max_pairs=DEFAULT_MAX_PAIRS,
+                  **kw) -> MeanJacobian:
+    """Every non-zero entry of the exact Jacobian of depth and colour w.r.t. the means
+    (the blocks of :func:`position_information` are ``sum_pixels`` of its outer products; the
+    full ``J^T J`` built from it is the exact reference for any scene size)."""
+    ts, _ = _tensors(gmap_or_tensors, device, dtype)
+    dt, dev = ts['means'].dtype, ts['means'].device
+    full = SensorNoise(**{**noise.__dict__, 'use_depth': True, 'use_color': True})
+    lists = []
+    with torch.no_grad():
+        proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
+                       camera, cam_to_world, near, far, **kw)
+        per_k = _per_k(proj)
+        bg = _bg(background, dt, dev)
+        Rt = proj.R.T
+        for r0, r1 in row_bands(proj, max_pairs):
+            bp = band_pairs(proj, r0, r1)
+            if bp is None:
+                continue
+            g = _band_gradients(proj, bp, camera, full, bg, per_k)
+            da_w = g['dalpha'] @ Rt
+            lists.append((proj.ids[bp.k], bp.pix, g['gD'] @ Rt, g['dC_da'][:, :, None] * da_w[:, None, :],
+                          g['depth_weight']))
+    if not lists:
+        z = torch.zeros(0, dtype=torch.long, device=dev)
+        f = torch.zeros(0, dtype=dt, device=dev)
+        return MeanJacobian(z, z, f.view(0, 3), f.view(0, 3, 3), f)
+    return MeanJacobian(*(torch.cat(x) for x in zip(*lists)))
+
+
+def fisher_from_jacobian(mj: MeanJacobian, n: int, num_pixels: int,
+                         noise: SensorNoise = SensorNoise()):
+    """The exact full ``J^T Sigma^-1 J`` (3n x 3n scipy sparse CSR) from :func:`mean_jacobian`."""
+    import scipy.sparse as sp
+    g = mj.gaussian.cpu().numpy()
+    p = mj.pixel.cpu().numpy()
+    cols = (3 * g[:, None] + np.arange(3)[None]).ravel()
+    blocks = []
+    if noise.use_depth:
+        vals = (mj.depth.double() * mj.depth_weight.double().sqrt()[:, None]).cpu().numpy().ravel()
+        blocks.append(sp.csr_matrix((vals, (np.repeat(p, 3), cols)), shape=(num_pixels, 3 * n)))
+    if noise.use_color:
+        vals = (mj.color.double() / noise.color_sigma).cpu().numpy()     # (P, 3ch, 3)
+        for ch in range(3):
+            blocks.append(sp.csr_matrix((vals[:, ch].ravel(), (np.repeat(p, 3), cols)),
+                                        shape=(num_pixels, 3 * n)))
+    J = sp.vstack(blocks).tocsr()
+    return (J.T @ J).tocsr()
 
 
 def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
@@ -143,14 +228,12 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     ts, n = _tensors(gmap_or_tensors, device, dtype)
     n = ts['means'].shape[0] if n is None else n
     dt, dev = ts['means'].dtype, ts['means'].device
-    bg = (torch.zeros(3, dtype=dt, device=dev) if background is None
-          else torch.as_tensor(background, dtype=dt, device=dev).reshape(3))
+    bg = _bg(background, dt, dev)
     ctx = torch.enable_grad() if differentiable else torch.no_grad()
     with ctx:
         proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
                        camera, cam_to_world, near, far, **kw)
-        cc = proj.cov_cam
-        per_k = torch.cat([proj.colors, proj.pc, cc[:, 0, 0:3], cc[:, 1, 1:3], cc[:, 2, 2:3]], dim=1)
+        per_k = _per_k(proj)
         Hk = torch.zeros(proj.ids.shape[0], 3, 3, dtype=dt, device=dev)
         for r0, r1 in row_bands(proj, max_pairs):
             bp = band_pairs(proj, r0, r1)
@@ -191,3 +274,56 @@ def visibility(gmap_or_tensors, camera: PinholeCamera, cam_to_world, device=None
                    camera, cam_to_world, **kw)
     return r.visibility(n).double().cpu().numpy()
 
+
+
+def dense_position_fisher(ts: dict, camera: PinholeCamera, cam_to_world,
+                          noise: SensorNoise = SensorNoise(), background=None, **kw) -> torch.Tensor:
+    """The exact, full ``J^T Sigma^-1 J`` (3N x 3N) of the means by autograd, for tiny scenes
+    only (one backward pass per output pixel value): the reference the blocks approximate."""
+    n = ts['means'].shape[0]
+    rest = (ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
+    kw = dict(kw, background=background)
+    with torch.no_grad():
+        r = render(ts['means'], *rest, camera, cam_to_world, **kw)
+    H = torch.zeros(3 * n, 3 * n, dtype=ts['means'].dtype, device=ts['means'].device)
+    if noise.use_depth:
+        Jd = torch.autograd.functional.jacobian(
+            lambda m: render(m, *rest, camera, cam_to_world, **kw).depth, ts['means']).reshape(-1, 3 * n)
+        wd = ((r.alpha >= max(noise.depth_alpha_min, 1e-10)).to(Jd.dtype)
+              / noise.depth_sigma(r.depth)).reshape(-1, 1)
+        H += (Jd * wd).T @ (Jd * wd)
+    if noise.use_color:
+        Jc = torch.autograd.functional.jacobian(
+            lambda m: render(m, *rest, camera, cam_to_world, **kw).color, ts['means']).reshape(-1, 3 * n)
+        H += Jc.T @ Jc / noise.color_sigma ** 2
+    return H
+
+
+def block_approximation_error(H_full, prior_scale: float) -> dict:
+    """What the per-Gaussian 3x3 blocks lose against the full ``H`` (3N x 3N, numpy or torch).
+
+    - ``offdiag_frobenius``: ||H - blockdiag(H)||_F / ||H||_F;
+    - ``utility_error``: relative error of I = tr(H P^-1) with a block-diagonal prior P
+      (0 up to rounding: I only reads the diagonal blocks);
+    - ``marginal_cov_trace_error_{median,max}``: per Gaussian, relative error of the trace of
+      the posterior position covariance, block ``(P_i + H_i)^-1`` vs the exact marginal of
+      ``(P + H)^-1``, with ``P = prior_scale I``. Positive = the block model is overconfident.
+    """
+    H = np.asarray(H_full.detach().cpu() if isinstance(H_full, torch.Tensor) else H_full, np.float64)
+    n = H.shape[0] // 3
+    blocks = np.stack([H[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(n)])
+    Hb = np.zeros_like(H)
+    for i in range(n):
+        Hb[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blocks[i]
+    P = prior_scale * np.eye(3 * n)
+    full_cov = np.linalg.inv(P + H)
+    tr_full = np.array([np.trace(full_cov[3 * i:3 * i + 3, 3 * i:3 * i + 3]) for i in range(n)])
+    tr_block = np.trace(np.linalg.inv(prior_scale * np.eye(3) + blocks), axis1=1, axis2=2)
+    rel = (tr_full - tr_block) / tr_full
+    u_full = np.trace(np.linalg.solve(P, H))
+    u_block = np.trace(np.linalg.solve(P, Hb))
+    return {'gaussians': n, 'prior_scale': prior_scale,
+            'offdiag_frobenius': float(np.linalg.norm(H - Hb) / max(np.linalg.norm(H), 1e-300)),
+            'utility_error': float(abs(u_full - u_block) / max(abs(u_full), 1e-300)),
+            'marginal_cov_trace_error_median': float(np.median(rel)),
+            'marginal_cov_trace_error_max': float(np.max(np.abs(rel)))}
