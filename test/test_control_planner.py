@@ -154,3 +154,15 @@ def test_replanning_when_the_map_blocks_the_path():
     p2 = rp.update((-1.4, 0.0), (1.5, 0.0))
     assert rp.replans == 2 and p2 is not p1 and not rp.path_blocked(p2)
     assert rp.update((-1.4, -1.5), (1.5, 0.0)) is not p2 and rp.replans == 3   # robot left the path
+
+
+def test_failed_plan_is_retried_only_when_something_changed():
+    grid = OccupancyGrid((-2, -2), (40, 40), GridParams(resolution=0.1, robot_radius=0.1))
+    ring = np.array([[math.cos(a), math.sin(a), 0] for a in np.linspace(0, 2 * math.pi, 400)])
+    grid.add(ring, np.ones(400))
+    rp = ReplanningPlanner(grid)
+    assert rp.update((0.0, 0.0), (1.8, 1.8)) is None and rp.replans == 1
+    assert rp.update((0.01, 0.01), (1.8, 1.8)) is None and rp.replans == 1    # same cell, same map
+    assert rp.update((0.35, 0.0), (1.8, 1.8)) is None and rp.replans == 2     # moved: retried
+    grid.remove(ring[:60], np.ones(60))                                        # a gap opens
+    assert rp.update((0.35, 0.0), (1.8, 1.8)) is not None and rp.reason == 'retry'

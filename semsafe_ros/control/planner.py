@@ -405,6 +405,8 @@ class ReplanningPlanner:
         self.last: Optional[PlanResult] = None
         self._goal = None
         self._version = -1
+        self._last_xy = None
+        self.reason = ''                 # why the last replan happened
         self.replans = 0
 
     def path_blocked(self, path: np.ndarray) -> bool:
@@ -418,8 +420,15 @@ class ReplanningPlanner:
         xy = np.asarray(xy, float)[:2]
         goal_xy = np.asarray(goal_xy, float)[:2]
         reason = None
-        if self.path is None or self._goal is None or not np.allclose(goal_xy, self._goal):
+        same_goal = self._goal is not None and np.allclose(goal_xy, self._goal)
+        if not same_goal:
             reason = 'new goal'
+        elif self.path is None:
+            # The last plan failed: try again only once the map changed (or the robot moved
+            # to another cell, which changes where a start inside the inflation escapes to).
+            if self.grid.version != self._version or not np.array_equal(
+                    self.grid.cell_of(xy), self.grid.cell_of(self._last_xy)):
+                reason = 'retry'
         elif self.grid.version != self._version and self.path_blocked(self.path):
             reason = 'path blocked'
         elif np.min(np.linalg.norm(self.path[:, :2] - xy, axis=1)) > self.max_deviation:
@@ -427,7 +436,9 @@ class ReplanningPlanner:
         self._version = self.grid.version
         if reason is None:
             return self.path
+        self.reason = reason
         self.last = self.astar.plan(xy, goal_xy)
+        self._last_xy = xy
         self.replans += 1
         self._goal = goal_xy
         self.path = self.last.poses if self.last.ok else None
