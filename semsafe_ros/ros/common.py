@@ -183,7 +183,14 @@ class Throttle:
             return
         n = self.suppressed.pop(key, 0)
         self.last[key] = now
-        getattr(self.logger, level)(text + (f' (x{n + 1} since last report)' if n else ''))
+        text += f' (x{n + 1} since last report)' if n else ''
+        # One call site per severity: rclpy refuses a call site whose severity changes.
+        if level == 'error':
+            self.logger.error(text)
+        elif level == 'warn':
+            self.logger.warning(text)
+        else:
+            self.logger.info(text)
 
 
 def extrinsic_matrix(vals: Sequence[float]) -> np.ndarray:

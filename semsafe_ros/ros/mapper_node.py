@@ -176,12 +176,16 @@ class GaussianMapperNode(Node):
         return best[1]
 
     def process(self):
-        while self.depth:
-            t, dmsg, arrived = self.depth[0]
+        """Fuse every waiting frame that can be matched; keep those whose odometry (or the
+        first CameraInfo) may still come; skip the rest with a reason."""
+        pending, self.depth = self.depth, collections.deque()
+        for item in pending:
+            t, dmsg, arrived = item
             status, T = self._pose_at(t)
-            if status == 'wait' and time.monotonic() - arrived < self._p['odom_wait']:
-                return
-            self.depth.popleft()
+            waited = time.monotonic() - arrived
+            if (status == 'wait' or self.camera is None) and waited < self._p['odom_wait']:
+                self.depth.append(item)
+                continue
             if status != 'ok':
                 self.diag.count('frames_no_odometry')
                 self.log('warn', 'sync_odom', f'frame at {t:.3f} s: no odometry within '

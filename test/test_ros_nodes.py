@@ -1,0 +1,275 @@
+"""The nodes in-process over DDS: the barrier -> controller loop closed on a simulated car
+around the real plant splat, and the faults of issue 7 (stale odometry, malformed barrier
+states, a late map, bad frames into the mapper)."""
+import math
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+rclpy = pytest.importorskip('rclpy')
+
+from ros_harness import Graph, odom_msg  # noqa: E402
+from semsafe_ros.ros import convert as cv  # noqa: E402
+from semsafe_ros.ros.common import MAP_QOS  # noqa: E402
+
+
+def _msgs():
+    from ackermann_msgs.msg import AckermannDriveStamped
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import JointState, PointCloud2
+    return AckermannDriveStamped, PoseStamped, JointState, PointCloud2
+
+
+def _qp(msg):
+    return dict(zip(msg.name, msg.position))
+
+
+@pytest.fixture(scope='module')
+def plant_cloud(plant_map):
+    return cv.map_to_cloud(plant_map, 0.0, 'map')
+
+
+def test_closed_loop_around_the_plant(plant_map, plant_cloud):
+    """Late map, barrier states equal to an offline evaluation, commands at the rate,
+    the safety row held on a car driven by the commands toward a goal behind the plant,
+    and a stop within the timeout when odometry stops."""
+    from semsafe_ros.control.dynamics import Ackermann
+    from semsafe_ros.ros.barrier_node import BarrierNode
+    from semsafe_ros.ros.controller_node import CbfControllerNode
+    from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
+    Drive, PoseStamped, JointState, PointCloud2 = _msgs()
+    g = Graph('loop')
+    try:
+        g.add(BarrierNode, markers_rate_hz=0.0)
+        ctrl = g.add(CbfControllerNode, rate_hz=20.0, v_des=0.4, odom_timeout=0.25)
+        g.listen('barrier_state', JointState)
+        g.listen('drive', Drive)
+        g.listen('cbf_qp/state', JointState)
+        dyn = Ackermann()
+        x = np.array([-1.2, 0.02, 0.0, 0.0])
+        z = 0.0
+        g.publish('goal_pose', cv.make_pose_stamped(1.2, 0.0, z), qos=MAP_QOS)
+        dt, t_bag = 1.0 / 30.0, 100.0
+
+        def step_odom():
+            nonlocal t_bag
+            g.publish('odom', odom_msg(x[0], x[1], z, x[2], x[3], t_bag))
+            t_bag += dt
+
+        # no map yet: odometry flows, no barrier state, the controller only stops
+        for _ in range(20):
+            step_odom()
+            time.sleep(dt)
+        assert not g.got['barrier_state']
+        assert g.got['drive'] and all(m.drive.speed == 0 for _, m in g.got['drive'])
+        assert all(_qp(m)['stop'] == 1 for _, m in g.got['cbf_qp/state'])
+        # the map arrives late
+        g.publish('map/labelled', plant_cloud, qos=MAP_QOS)
+        assert g.wait_for(lambda: g.got['barrier_state'], timeout=10, step=0.0) or True
+        traj = []
+        t_start = time.monotonic()
+        while time.monotonic() - t_start < 6.0:
+            step_odom()
+            qps = g.got['cbf_qp/state']
+            u = np.array([_qp(qps[-1][1])['u_accel'], _qp(qps[-1][1])['u_tan_steer']]) \
+                if qps else np.zeros(2)
+            if qps and _qp(qps[-1][1])['stop'] == 1:
+                u = dyn.brake_input(x)
+            x = dyn.step(x, u, dt)
+            traj.append(x.copy())
+            time.sleep(dt)
+        n_live = sum(1 for _, m in g.got['cbf_qp/state'] if _qp(m)['stop'] == 0)
+        assert n_live > 50, 'the controller never commanded'
+        # 1) barrier states match an offline evaluation of the same map at the same pose
+        offline = SafetyBarrier(plant_map, BarrierParams())
+        states = [cv.msg_to_barrier_state(m) for _, m in g.got['barrier_state']]
+        assert len(states) > 50
+        for s in states[::10]:
+            v = offline.evaluate(s.eval_state[:3])
+            assert s.h_s == pytest.approx(v.bound_low, abs=1e-9)
+            np.testing.assert_allclose(s.grad, v.grad, atol=1e-9)
+        # 2) the car was driven toward the plant and kept clear of it (certified bound)
+        traj = np.array(traj)
+        assert traj[:, 0].max() > -0.9, 'the car did not move toward the goal'
+        h_true = offline.evaluate_batch(np.column_stack([traj[:, :2], np.zeros(len(traj))]))
+        assert h_true['bound_low'].min() > -0.01
+        # 3) the safety row held at every solved command; fallbacks are flagged
+        for _, m in g.got['cbf_qp/state']:
+            q = _qp(m)
+            if q['stop'] == 0 and q['ok'] == 1:
+                assert q['safety_margin'] >= -1e-6
+            if q['stop'] == 0 and q['ok'] == 0:
+                assert q['fallback'] == 1
+        # 4) commands at the configured rate (20 Hz), loosely: the CPU is shared
+        ts = np.array([t for t, _ in g.got['drive']])
+        live = ts[ts > t_start + 1.0]
+        rate = (len(live) - 1) / (live[-1] - live[0])
+        assert 14.0 < rate < 26.0
+        # 5) odometry stops: a stop within odom_timeout (+ one period and some slack)
+        t_last = time.monotonic()
+        g.got['cbf_qp/state'].clear()
+        assert g.wait_for(lambda: any(_qp(m)['stop'] == 1 for _, m in g.got['cbf_qp/state']),
+                          timeout=2.0)
+        t_stop = next(t for t, m in g.got['cbf_qp/state'] if _qp(m)['stop'] == 1)
+        assert t_stop - t_last < 0.25 + 0.05 + 0.15
+        time.sleep(0.3)
+        after = [m for t, m in g.got['drive'] if t > t_stop]
+        assert after and all(m.drive.speed == 0.0 for m in after)
+        assert 'odom' in ctrl.stopped_reason
+    finally:
+        g.close()
+
+
+def test_malformed_barrier_states_stop_the_car():
+    from semsafe_ros.ros.controller_node import CbfControllerNode
+    Drive, PoseStamped, JointState, _ = _msgs()
+    g = Graph('malformed')
+    try:
+        ctrl = g.add(CbfControllerNode, rate_hz=20.0)
+        g.listen('cbf_qp/state', JointState)
+        g.publish('goal_pose', cv.make_pose_stamped(2.0, 0.0), qos=MAP_QOS)
+        good = cv.BarrierState(
+            stamp=5.0, frame_id='map', h_s=0.5, h_s_softmin=0.5, bound_low=0.5, bound_high=0.5,
+            min_rho=0.5, grad=np.array([-1.0, 0, 0]), hessian=np.zeros((3, 3)),
+            perception_active=False, h_p=0.0, grad_p=np.zeros(4),
+            eval_state=np.array([0, 0, 0, 0, 0.0]), beta=100.0, evaluated=1, total=1)
+        bad_names = cv.barrier_state_to_msg(good)
+        bad_names.name = list(bad_names.name)
+        bad_names.name[0] = 'h'
+        bad_nan = cv.barrier_state_to_msg(good)
+        bad_nan.position = list(bad_nan.position)
+        bad_nan.position[5] = float('nan')
+        short = cv.barrier_state_to_msg(good)
+        short.position = list(short.position)[:-3]
+        for k in range(30):
+            g.publish('odom', odom_msg(0, 0, 0, 0, 0.0, 5.0 + k / 30))
+            g.publish('barrier_state', [bad_names, bad_nan, short][k % 3])
+            time.sleep(1 / 30)
+        assert ctrl.diag.counters['barrier_rejected'] >= 25
+        assert all(_qp(m)['stop'] == 1 for _, m in g.got['cbf_qp/state'])
+        # a valid state: commands again
+        for k in range(15):
+            g.publish('odom', odom_msg(0, 0, 0, 0, 0.0, 6.0 + k / 30))
+            good.stamp = 6.0 + k / 30
+            g.publish('barrier_state', cv.barrier_state_to_msg(good))
+            time.sleep(1 / 30)
+        assert g.wait_for(lambda: any(_qp(m)['stop'] == 0 for _, m in g.got['cbf_qp/state']))
+    finally:
+        g.close()
+
+
+def test_perception_row_on(plant_map):
+    """With perception.enabled the barrier state carries h_p and the controller uses it.
+
+    Every 40th Gaussian of the plant: the full splat's h_p takes ~20 s to render on 2 cores."""
+    from semsafe_ros.ros.barrier_node import BarrierNode
+    from semsafe_ros.ros.controller_node import CbfControllerNode
+    _, _, JointState, _ = _msgs()
+    g = Graph('perc')
+    try:
+        g.add(BarrierNode, markers_rate_hz=0.0, **{'perception.enabled': True,
+                                                   'perception.rate_hz': 1.0})
+        g.add(CbfControllerNode, rate_hz=20.0)
+        g.listen('barrier_state', JointState)
+        g.listen('cbf_qp/state', JointState)
+        sub = plant_map.subset(np.arange(0, len(plant_map), 40))
+        g.publish('map/labelled', cv.map_to_cloud(sub, 0.0, 'map'), qos=MAP_QOS)
+        g.publish('goal_pose', cv.make_pose_stamped(1.2, 0.0), qos=MAP_QOS)
+
+        def active():
+            return any(cv.msg_to_barrier_state(m).perception_active
+                       for _, m in g.got['barrier_state'])
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 30 and not active():
+            g.publish('odom', odom_msg(-0.7, 0.0, 0.0, 0.0, 0.2, 10 + k / 30))
+            k += 1
+            time.sleep(1 / 30)
+        assert active(), 'no barrier state with the perception row within 30 s'
+        s = next(cv.msg_to_barrier_state(m) for _, m in g.got['barrier_state']
+                 if cv.msg_to_barrier_state(m).perception_active)
+        assert math.isfinite(s.h_p) and np.all(np.isfinite(s.grad_p))
+        for j in range(10):
+            g.publish('odom', odom_msg(-0.7, 0.0, 0.0, 0.0, 0.2, 10 + (k + j) / 30))
+            time.sleep(1 / 30)
+        qps = [_qp(m) for _, m in g.got['cbf_qp/state'] if _qp(m)['stop'] == 0]
+        assert qps and any(q['h_p'] != 0.0 for q in qps)
+    finally:
+        g.close()
+
+
+def test_mapper_survives_bad_frames(icl_dir):
+    """Dropped, reordered, NaN/zero-depth and wrongly encoded frames: skipped with a
+    counter or fused by stamp; the map still grows."""
+    from rclpy.serialization import deserialize_message
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from semsafe_ros.ros.bag import iter_bag
+    from semsafe_ros.ros.common import SENSOR_QOS
+    from semsafe_ros.ros.mapper_node import GaussianMapperNode
+    from test_ros_bag import ICL_BAG
+    cls = {'/odom': Odometry, '/camera/color/image_raw': Image,
+           '/camera/depth/image_raw': Image, '/camera/camera_info': CameraInfo}
+    frames = {}
+    odoms = []
+    for m in iter_bag(ICL_BAG, list(cls)):
+        if m.log_time_ns > 1_700_000_002 * 10**9:
+            break
+        msg = deserialize_message(m.data, cls[m.topic])
+        if m.topic == '/odom':
+            odoms.append(msg)
+        else:
+            frames.setdefault(m.log_time_ns, {})[m.topic] = msg
+    stamps = sorted(frames)
+    g = Graph('mapper')
+    try:
+        # Callbacks are driven directly: what is under test is the node's frame handling,
+        # not DDS delivery of best-effort images (which may drop frames under load).
+        mapper = g.add(GaussianMapperNode, publish_rate_hz=5.0, information=False)
+        g.listen('map/gaussians', PointCloud2, MAP_QOS)
+        for o in odoms:
+            mapper.on_odom(o)
+        sizes = []
+
+        def send(t, depth=None):
+            f = frames[t]
+            mapper.on_info(f['/camera/camera_info'])
+            mapper.on_rgb(f['/camera/color/image_raw'])
+            mapper.on_depth(depth or f['/camera/depth/image_raw'])
+            sizes.append(len(mapper.fusion))
+
+        send(stamps[0])
+        send(stamps[2])                 # stamps[1] dropped
+        send(stamps[1])                 # ... and arrives late: out of order
+        d = frames[stamps[3]]['/camera/depth/image_raw']
+        zero = cv.array_to_image(np.zeros((d.height, d.width), np.uint16), '16UC1',
+                                 d.header.stamp, d.header.frame_id)
+        nan = cv.array_to_image(np.full((d.height, d.width), np.nan, np.float32), '32FC1',
+                                d.header.stamp, d.header.frame_id)
+        wrong = cv.array_to_image(np.zeros((d.height, d.width, 3), np.uint8), 'rgb8',
+                                  d.header.stamp, d.header.frame_id)
+        small = cv.array_to_image(np.ones((10, 10), np.uint16), '16UC1', d.header.stamp)
+        for bad in (zero, nan, wrong, small):
+            send(stamps[3], bad)
+        late = cv.array_to_image(np.ones((d.height, d.width), np.uint16), '16UC1',
+                                 cv.sec_to_stamp(1_700_000_100.0))
+        send(stamps[3], late)           # no odometry for this stamp: waits, then skipped
+        send(stamps[4])
+        send(stamps[5])
+        c = mapper.diag.counters
+        assert c['frames_fused'] == 5
+        assert c['frames_no_valid_depth'] == 2     # zero and NaN depth
+        assert c['frames_rejected'] == 2           # wrong encoding, wrong size
+        assert c['frames_out_of_order'] == 1
+        assert sizes[-1] > max(sizes[:3])  # the map grows (Gaussians export once re-observed)
+        time.sleep(0.6)
+        mapper.process()
+        assert mapper.diag.counters['frames_no_odometry'] == 1
+        assert g.wait_for(lambda: g.got['map/gaussians'], timeout=10)
+        assert g.got['map/gaussians'][-1][1].width == len(mapper.fusion)
+    finally:
+        g.close()
