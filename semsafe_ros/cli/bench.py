@@ -10,6 +10,7 @@ import importlib
 BENCHMARKS = {
     'barrier': 'semsafe_ros.bench.barrier',
     'qp': 'semsafe_ros.bench.qp',
+    'render': 'semsafe_ros.bench.render',
 }
 
 
