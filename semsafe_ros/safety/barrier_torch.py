@@ -137,4 +137,4 @@ class TorchBarrier:
         hess[_J6, _I6] = hs6
         return {'h_s': float(h), 'grad': grad.cpu().numpy().astype(np.float64),
                 'hessian': hess.cpu().numpy().astype(np.float64), 'min_rho': float(mn),
-                'bound_low': float(low)}
+                'bound_low': min(float(low), float(h))}
