@@ -194,19 +194,21 @@ class OccupancyGrid:
     def segment_free(self, a, b) -> bool:
         """Whether the straight segment a -> b crosses only free cells (exact cell traversal:
         every cell the segment passes through, found from its grid-line crossings)."""
-        a, b = np.asarray(a, float)[:2], np.asarray(b, float)[:2]
-        ga, gb = (a - self.origin) / self.res, (b - self.origin) / self.res
+        ga = (np.asarray(a, float)[:2] - self.origin) / self.res
+        gb = (np.asarray(b, float)[:2] - self.origin) / self.res
         d = gb - ga
         ts = [np.array([0.0, 1.0])]
         for k in range(2):
             if abs(d[k]) > 1e-12:
-                lo, hi = sorted((ga[k], gb[k]))
-                lines = np.arange(math.floor(lo) + 1, math.ceil(hi))
-                ts.append((lines - ga[k]) / d[k])
-        t = np.unique(np.concatenate(ts))
-        mid = 0.5 * (t[:-1] + t[1:]) if len(t) > 1 else t
-        pts = a + mid[:, None] * (b - a)
-        return bool(self.is_free(pts).all() and self.is_free(np.stack([a, b])).all())
+                lo, hi = (ga[k], gb[k]) if ga[k] < gb[k] else (gb[k], ga[k])
+                ts.append((np.arange(math.floor(lo) + 1, math.ceil(hi)) - ga[k]) / d[k])
+        t = np.sort(np.concatenate(ts))
+        mid = np.concatenate([[0.0], 0.5 * (t[:-1] + t[1:]), [1.0]])
+        ij = np.floor(ga + mid[:, None] * d).astype(np.int64)
+        i, j = ij[:, 0], ij[:, 1]
+        if i.min() < 0 or j.min() < 0 or i.max() >= self.nx or j.max() >= self.ny:
+            return False
+        return not self.blocked[i, j].any()
 
 
 @dataclass
@@ -295,41 +297,36 @@ class AStarPlanner:
         """A* over the grid padded with a blocked border (no bounds checks in the loop).
 
         s, goal: flat indices into the unpadded (nx, ny) grid. Returns (cells, expanded).
+        The heuristic is tabulated once per plan (numpy) so the loop only indexes lists.
         """
         nx, ny = blocked_grid.shape
         W = ny + 2
         pad = np.ones((nx + 2, W), np.uint8)
         pad[1:-1, 1:-1] = blocked_grid
         blocked = bytearray(pad.tobytes())
-        closed = bytearray(len(blocked))
+        skip = bytearray(blocked)            # blocked or closed
         to_pad = lambda c: (c // ny + 1) * W + (c % ny + 1)  # noqa: E731
         sp, gp = to_pad(s), to_pad(goal)
         gi, gj = divmod(gp, W)
-        wgt = self.heuristic_weight
+        di = np.abs(np.arange(nx + 2) - gi)[:, None]
+        dj = np.abs(np.arange(W) - gj)[None, :]
+        H = (self.heuristic_weight * ((di + dj) + (SQRT2 - 2.0) * np.minimum(di, dj))).ravel().tolist()
         INF = math.inf
         gscore = [INF] * len(blocked)
         parent = [-1] * len(blocked)
         gscore[sp] = 0.0
-        k = SQRT2 - 2.0
-
-        def h(c):
-            di, dj = divmod(c, W)
-            di, dj = abs(di - gi), abs(dj - gj)
-            return wgt * ((di + dj) + k * (di if di < dj else dj))
-
         # (offset, cost, the two orthogonal cells a diagonal must not cut through)
         steps = ((1, 1.0, 0, 0), (-1, 1.0, 0, 0), (W, 1.0, 0, 0), (-W, 1.0, 0, 0),
                  (W + 1, SQRT2, W, 1), (W - 1, SQRT2, W, -1),
                  (-W + 1, SQRT2, -W, 1), (-W - 1, SQRT2, -W, -1))
-        h0 = h(sp)
-        heap = [(h0, h0, sp)]
+        heap = [(H[sp], H[sp], sp)]
         push, pop = heapq.heappush, heapq.heappop
         expanded = 0
         while heap:
-            _, _, c = pop(heap)
-            if closed[c]:
+            c = pop(heap)[2]
+            if skip[c]:
                 continue
-            closed[c] = 1
+            skip[c] = 1
             expanded += 1
             if c == gp:
                 path = [c]
@@ -341,13 +338,13 @@ class AStarPlanner:
             gc = gscore[c]
             for o, w, a, b in steps:
                 n = c + o
-                if blocked[n] or closed[n] or (a and (blocked[c + a] or blocked[c + b])):
+                if skip[n] or (a and (blocked[c + a] or blocked[c + b])):
                     continue
                 ng = gc + w
                 if ng < gscore[n]:
                     gscore[n] = ng
                     parent[n] = c
-                    hn = h(n)
+                    hn = H[n]
                     # Ties on f go to the deeper node (smaller h): fewer expansions in open space.
                     push(heap, (ng + hn, hn, n))
         return None, expanded
