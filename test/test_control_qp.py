@@ -198,3 +198,14 @@ def test_map_without_obstacles_passes_the_reference_through_the_box():
         # -inf (or +inf with a gradient) is not a valid barrier: safe stop.
         assert ctl.step(x, u_ref, (-np.inf, np.zeros(3), np.zeros((3, 3)))).status == NAN_INPUT
         assert ctl.step(x, u_ref, (np.inf, np.ones(3), np.zeros((3, 3)))).status == NAN_INPUT
+
+
+def test_result_diagnostics_are_plain_json():
+    import json
+    ctl = CbfQpController(Unicycle())
+    r = ctl.step(np.zeros(3), np.array([0.5, 0.0]), (0.1, np.array([-1.0, 0, 0]), np.zeros((3, 3))),
+                 (0.2, np.array([0.0, 0, 0, 1.0])))
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d['status'] == 'solved' and d['active'] == ['safety'] and d['h_p'] == pytest.approx(0.2)
+    nan = ctl.step(np.zeros(3), np.array([np.nan, 0.0]), (0.1, np.zeros(3), np.zeros((3, 3))))
+    assert json.loads(json.dumps(nan.to_dict()))['safety_margin'] is None

@@ -76,6 +76,17 @@ class QpResult:
     u_ref: np.ndarray
     safety_margin: float          # a_s . u - b_s at the returned u (>= 0 when the row holds)
 
+    def to_dict(self) -> dict:
+        """Plain-JSON diagnostics (non-finite numbers become None)."""
+        def num(v):
+            return float(v) if v is not None and math.isfinite(v) else None
+        return {'u': [float(v) for v in self.u], 'u_ref': [float(v) for v in self.u_ref],
+                'delta': float(self.delta), 'status': self.status, 'ok': bool(self.ok),
+                'fallback_used': bool(self.fallback_used), 'stop': bool(self.stop),
+                'h_s': num(self.h_s), 'h_p': num(self.h_p), 'active': list(self.active),
+                'solve_ms': float(self.solve_ms), 'step_ms': float(self.step_ms),
+                'iterations': int(self.iterations), 'safety_margin': num(self.safety_margin)}
+
 
 def _finite(*arrays) -> bool:
     for a in arrays:
