@@ -239,3 +239,25 @@ def test_torch_exact_matches_numpy_on_plant(plant_map, plant_barrier):
         np.testing.assert_allclose(tv['grad'], ex.grad, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(tv['hessian'], ex.hessian, rtol=1e-6,
                                    atol=1e-7 * max(1.0, np.abs(ex.hessian).max()))
+
+
+def test_update_with_gaussians_in_new_space(plant_map):
+    """Growth into empty space creates cells outside every block (scanned at cell level)."""
+    rng = np.random.default_rng(7)
+    part = plant_map.subset(rng.choice(len(plant_map), 20_000, replace=False))
+    moved = part.copy()
+    moved.means = moved.means + np.array([0.9, 0.0, 0.0])
+    grown = plant_map.concatenate(moved)
+    bar = SafetyBarrier(plant_map)
+    bar.update(grown)
+    assert len(bar.index.loose) > 0
+    ref = SafetyBarrier(grown)
+    P = np.vstack([plant_queries(grown, 4, seed=8),
+                   moved.means[:3] + np.array([0.06, 0.0, 0.0]), [[0.45, 0.0, 0.0]]])
+    batch = bar.evaluate_batch(P)
+    for k, p in enumerate(P):
+        a, e = bar.evaluate(p), ref.evaluate(p, exact=True)
+        assert a.bound_low <= e.h_s + 1e-12 <= a.bound_high + 2e-12
+        assert a.min_rho == pytest.approx(e.min_rho, abs=1e-12)
+        assert batch['h_s'][k] == pytest.approx(a.h_s, abs=1e-12)
+    np.testing.assert_allclose(bar.min_rho(P), batch['min_rho'], atol=1e-12)

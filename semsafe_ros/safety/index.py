@@ -282,10 +282,10 @@ class CellIndex:
             qc, cells1 = _expand_ranges(np.arange(K), c_lo, c_hi)
         else:
             qc, cells1 = np.zeros(0, np.int64), np.zeros(0, np.int64)
-        if len(self.loose):
-            ql = np.repeat(np.arange(K), len(self.loose))
-            qc = np.concatenate([qc, ql])
-            cells1 = np.concatenate([cells1, np.tile(self.loose, K)])
+        if len(self.loose):   # plus the most promising loose cell (cells created by updates)
+            Ll = self.cell_bounds(P[:, None, :], self.loose[None, :])
+            qc = np.concatenate([qc, np.arange(K)])
+            cells1 = np.concatenate([cells1, self.loose[np.argmin(Ll, axis=1)]])
             o = np.argsort(qc, kind='stable')
             qc, cells1 = qc[o], cells1[o]
         q1, rows1 = self.expand(qc, cells1)
