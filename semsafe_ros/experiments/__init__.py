@@ -11,6 +11,7 @@ import importlib
 # name -> module (imported lazily: each pulls in the control and safety stacks).
 EXPERIMENTS = {
     'safety-table': 'semsafe_ros.experiments.safety_table',
+    'semantic': 'semsafe_ros.experiments.semantic',
 }
 
 

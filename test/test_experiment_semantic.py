@@ -1,0 +1,41 @@
+"""semantic experiment and the in-process closed loop it runs on."""
+import json
+
+import numpy as np
+import pytest
+
+from semsafe_ros.experiments import semantic
+from semsafe_ros.experiments.closed_loop import LoopParams, controller_map, run_loop
+from semsafe_ros.sim.scenes import make_scene
+
+
+def test_controller_map_drops_the_floor_and_geometric_has_unit_kappa():
+    s = make_scene('room', 0, splat_density=40)
+    g = controller_map(s, semantic=True)
+    assert not (g.class_id == s.class_index('floor')).any() and len(g) > 100
+    assert g.kappa.min() < 1.0
+    g1 = controller_map(s, semantic=False)
+    np.testing.assert_array_equal(g1.kappa, 1.0)
+    np.testing.assert_array_equal(g1.means, g.means)
+
+
+@pytest.mark.slow
+def test_closed_loop_reaches_the_goal_without_collision():
+    s = make_scene('room', 0, splat_density=60)
+    r = run_loop(s, LoopParams(steps=700))
+    assert r.reached and not r.collided
+    assert r.summary['min_h_s'] >= -1e-3            # the barrier held (up to integration error)
+    assert r.summary['min_clearance'] > 0.0         # and the ground truth agrees
+    assert r.summary['path_length'] > 0.9 * np.linalg.norm(s.goal[:2] - s.start[:2])
+    assert set(r.summary['min_distance_by_class']) >= {'wall', 'furniture'}
+
+
+@pytest.mark.slow
+def test_semantic_experiment_quick(tmp_path):
+    out = tmp_path / 'semantic'
+    semantic.main(out_dir=str(out), quick=True, progress=lambda m: None)
+    res = json.loads((out / 'results.json').read_text())['results']
+    assert [r['method'] for r in res] == ['geometric', 'semantic']
+    assert all(np.isfinite(r['path_length']) and r['steps'] > 0 for r in res)
+    assert (out / 'semantic_trajectories.png').stat().st_size > 0
+    assert '| scene | safety |' in (out / 'table.md').read_text()
