@@ -1,0 +1,156 @@
+"""End to end, with node processes: the real ICL bag replayed through the whole graph by
+scripts/replay.sh, and a node killed and restarted while the rest keeps running."""
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+BIN = pathlib.Path(sys.executable).parent
+
+
+def _qp(msg):
+    return dict(zip(msg.name, msg.position))
+
+
+def test_replay_real_bag_through_the_graph(tmp_path):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState, PointCloud2
+
+    from semsafe_ros.ros import convert as cv
+    from semsafe_ros.ros.bag import iter_bag
+    from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
+    bag = REPO / 'bags' / 'icl_livingroom1.mcap'
+    run = tmp_path / 'run'
+    # Half speed: the shared 2-core CI machine still lets the mapper fuse a fair share.
+    r = subprocess.run(['bash', str(REPO / 'scripts' / 'replay.sh'), str(bag), '--summary',
+                        str(run), '--rate', '0.5'], capture_output=True, text=True, timeout=240,
+                       env=dict(os.environ))
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    for name in ('gaussian_mapper', 'semantic_labeler', 'barrier_node', 'astar_planner',
+                 'cbf_controller', 'recorder'):
+        assert f'stopped {name} (exit 0)' in r.stdout, r.stdout
+    s = json.loads((run / 'summary.json').read_text())
+    # the map grows, labels arrive
+    assert s['map']['grew'] and s['map']['gaussians_last'] > 2000
+    assert s['labelled_map']['messages'] >= 2 and s['labelled_map']['fields_present']
+    assert s['barrier_state']['messages'] > 50 and s['barrier_state']['rejected'] == 0
+    # commands at the configured rate (20 Hz; loose, the CPU is shared)
+    assert 15.0 < s['commands']['rate_hz'] < 25.0
+    assert s['commands']['qp_solved'] > 20
+    # barrier states equal an offline evaluation of the same recorded map at the same pose
+    maps, states, qps = [], [], []
+    for m in iter_bag(run / 'outputs.mcap', ['/map/labelled', '/barrier_state',
+                                             '/cbf_qp/state']):
+        if m.topic == '/map/labelled':
+            maps.append((m.log_time_ns, cv.cloud_to_map(deserialize_message(m.data,
+                                                                           PointCloud2))))
+        elif m.topic == '/barrier_state':
+            states.append((m.log_time_ns, cv.msg_to_barrier_state(
+                deserialize_message(m.data, JointState))))
+        else:
+            qps.append(_qp(deserialize_message(m.data, JointState)))
+    barriers = [(t, SafetyBarrier(g, BarrierParams())) for t, g in maps]
+    matched = 0
+    for t, st in states[::5]:
+        # the map the node held: the last one recorded before, or the one before that
+        # (a new map is indexed for ~0.1 s while the old one still answers)
+        cands = [b for tb, b in barriers if tb <= t][-2:]
+        assert cands, 'a barrier state before any labelled map'
+        vals = [b.evaluate(st.eval_state[:3]).bound_low for b in cands]
+        assert min(abs(v - st.h_s) for v in vals) < 1e-9
+        matched += abs(vals[-1] - st.h_s) < 1e-9
+    assert matched >= 0.8 * len(states[::5])
+    # the safety row holds at every solved command; the rest are flagged stops/fallbacks
+    for q in qps:
+        if q['stop'] == 0 and q['ok'] == 1:
+            assert q['safety_margin'] >= -1e-6
+        elif q['stop'] == 0:
+            assert q['fallback'] == 1
+
+
+def test_node_killed_and_restarted(plant_map):
+    """kill -9 the barrier node: the controller stops the car within its timeout and keeps
+    running; a restarted barrier node gets the latched map and commands resume."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+
+    from ros_harness import odom_msg
+    from semsafe_ros.ros import convert as cv
+    from semsafe_ros.ros.common import MAP_QOS
+    params = str(REPO / 'config' / 'semsafe.yaml')
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+
+    def start(exe):
+        return subprocess.Popen([str(BIN / exe), '--ros-args', '--params-file', params],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env=env)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('kill_probe', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    got = []
+    node.create_subscription(JointState, 'cbf_qp/state',
+                             lambda m: got.append((time.monotonic(), _qp(m))), 50)
+    pub_map = node.create_publisher(type(cv.map_to_cloud(plant_map.subset(np.arange(3)), 0)),
+                                    'map/labelled', MAP_QOS)
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Odometry
+    pub_goal = node.create_publisher(PoseStamped, 'goal_pose', MAP_QOS)
+    pub_odom = node.create_publisher(Odometry, 'odom', 10)
+    sub = plant_map.subset(np.arange(0, len(plant_map), 4))
+    pub_map.publish(cv.map_to_cloud(sub, 0.0, 'map'))
+    pub_goal.publish(cv.make_pose_stamped(1.2, 0.0))
+    stop = threading.Event()
+
+    def feed():
+        k = 0
+        while not stop.is_set():
+            pub_odom.publish(odom_msg(-1.0, 0.0, 0.0, 0.0, 0.0, 50.0 + k / 30))
+            k += 1
+            time.sleep(1 / 30)
+    procs = {'barrier_node': start('barrier_node'), 'cbf_controller': start('cbf_controller')}
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+
+    def spin_until(pred, timeout):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            ex.spin_once(timeout_sec=0.05)
+            if pred():
+                return True
+        return False
+    try:
+        assert spin_until(lambda: any(q['stop'] == 0 for _, q in got), 60), 'no live command'
+        procs['barrier_node'].send_signal(signal.SIGKILL)
+        procs['barrier_node'].wait(10)
+        t_kill = time.monotonic()
+        assert spin_until(lambda: any(q['stop'] == 1 and t > t_kill for t, q in got), 5)
+        t_stop = next(t for t, q in got if q['stop'] == 1 and t > t_kill)
+        assert t_stop - t_kill < 0.3 + 0.05 + 0.3  # barrier_timeout + a period + slack
+        assert procs['cbf_controller'].poll() is None, 'the controller died with the barrier'
+        procs['barrier_node'] = start('barrier_node')
+        t_restart = time.monotonic()
+        assert spin_until(lambda: any(q['stop'] == 0 and t > t_restart for t, q in got), 60), \
+            'commands did not resume after the restart'
+    finally:
+        stop.set()
+        th.join(2)
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {n: p.wait(20) for n, p in procs.items()}
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert codes['cbf_controller'] == 0 and codes['barrier_node'] == 0
