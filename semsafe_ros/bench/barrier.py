@@ -28,6 +28,9 @@ def add_parser(sub):
     p.add_argument('--map', default=None, help='splat to tile (default: shared plant.ply)')
     p.add_argument('--seed', type=int, default=0, help='tiling and trajectory seed')
     p.add_argument('--device', default=None, help='torch device (default cuda if present)')
+    p.add_argument('--torch-threads', type=int, default=1,
+                   help='torch CPU threads (default 1: with other work on the cores, more '
+                        'threads spin and slow down badly; 0 = torch default)')
     p.add_argument('--json', action='store_true', help='print a JSON list, one object per size')
     p.add_argument('--avar-mc', action='store_true',
                    help='instead: print the AV@R linearisation vs Monte Carlo table')
@@ -151,6 +154,9 @@ def bench_size(base, size: int, args, show: bool) -> dict:
     _progress(f'{tag}: exact numpy', show)
     exact = timed(lambda i: bar.evaluate(P[kx[i]], exact=True), len(kx))
     _progress(f'{tag}: exact torch', show)
+    import torch
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
     tb = TorchBarrier(bar, device=args.device)
     tb.evaluate(P[0])
     tb.synchronize()
@@ -159,6 +165,7 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         tb.evaluate(P[kx[i]])
         tb.synchronize()
     torch_t = timed(torch_q, len(kx))
+    tb_device = tb.device
     del tb
     _progress(f'{tag}: per-Gaussian baseline', show)
     cbf = PerGaussianCBF(gmap, bar.params.robot_radius, bar.params.opacity_min)
@@ -182,6 +189,7 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         'beta': float(bar.params.beta_for(total)),
         'speedup_vs_baseline': float(np.median(base_t) / np.median(culled)),
         'queries': len(P), 'exact_queries': len(kx), 'baseline_queries': len(kb),
+        'torch_device': str(tb_device), 'torch_threads': torch.get_num_threads(),
     }
     return out
 
@@ -247,7 +255,8 @@ def run(args):
         return 0
     m = machine()
     print(f'machine: {m["cores"]} cores, {m["cpu"]}; queries {args.queries} culled, '
-          f'{args.exact_queries} exact, {args.baseline_queries} baseline (medians, ms)')
+          f'{args.exact_queries} exact, {args.baseline_queries} baseline (medians, ms); torch '
+          f'{results[0]["torch_device"]}, {results[0]["torch_threads"]} thread(s)')
     cols = ['size', 'exact_numpy_ms', 'exact_torch_ms', 'culled_ms', 'culled_p95_ms',
             'baseline_ms', 'index_build_ms', 'index_update_ms', 'evaluated_median',
             'speedup_vs_baseline']
