@@ -49,3 +49,28 @@ def test_pure_pursuit_turns_in_place_or_at_full_lock_for_targets_behind():
     assert abs(u[1]) == pytest.approx(car.tan_max)
     with pytest.raises(TypeError):
         PurePursuit()(DoubleIntegrator(), np.zeros(6), path)
+
+
+def test_ackermann_reaches_a_goal_inside_its_turning_circle_by_reversing():
+    car = Ackermann(v_min=-0.3, v_max=0.5)            # min turning radius L / tan(0.45) = 0.68
+    goal = np.array([0.2, 0.35])
+    path = np.linspace([0.0, 0.0], goal, 10)
+    pp = PurePursuit(lookahead=0.3, v_des=0.4)
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    reversed_ = False
+    for _ in range(3000):
+        u = pp(car, x, path)
+        x = car.step(x, u, 0.01)
+        reversed_ |= x[3] < -0.05
+        if np.linalg.norm(x[:2] - goal) < pp.goal_tolerance:
+            break
+    assert reversed_ and np.linalg.norm(x[:2] - goal) < pp.goal_tolerance
+    # Without reverse the same car can only circle.
+    forward_only = Ackermann(v_min=0.0, v_max=0.5)
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    pp.reset()
+    best = np.inf
+    for _ in range(3000):
+        x = forward_only.step(x, pp(forward_only, x, path), 0.01)
+        best = min(best, np.linalg.norm(x[:2] - goal))
+    assert best > pp.goal_tolerance

@@ -50,12 +50,12 @@ class PurePursuit:
     speed_gain: float = 2.0       # Ackermann: a_ref = k (v_target - v)
 
     def __post_init__(self):
-        self._progress = 0
-        self._path_id = None
+        self.reset()
 
     def reset(self):
         self._progress = 0
         self._path_id = None
+        self._reversing = False
 
     def target(self, xy, path) -> tuple[np.ndarray, float]:
         """Lookahead point on the path and the remaining distance to its end."""
@@ -103,12 +103,27 @@ class PurePursuit:
             return np.array([min(v, dyn.v_max), w])
         if isinstance(dyn, Ackermann):
             k_max = dyn.tan_max / dyn.wheelbase
-            if abs(alpha) > math.pi / 2:      # target behind: full lock, creep
+            vx = float(x[3])
+            # Target sharper than the steering allows, or behind: circling would not reach it,
+            # so a car that can reverse backs up with opposite lock (a multi-point turn) until
+            # the target is reachable forward again (with hysteresis).
+            if dyn.v_min < 0 and goal_d >= self.goal_tolerance:
+                if abs(kappa) > k_max or abs(alpha) > math.pi / 2:
+                    self._reversing = True
+                elif abs(kappa) < 0.7 * k_max:
+                    self._reversing = False
+            else:
+                self._reversing = False
+            if self._reversing:
+                v = max(dyn.v_min, -0.5 * self.v_des)
+                lock = math.copysign(k_max, alpha)
+                kappa = lock if vx > 1e-3 else -lock      # still rolling forward: keep turning in
+            elif abs(alpha) > math.pi / 2:      # target behind, no reverse: full lock, creep
                 kappa = math.copysign(k_max, alpha)
                 v = min(v, 0.3 * dyn.v_max)
             kappa = float(np.clip(kappa, -k_max, k_max))
             v = min(v, dyn.v_max)
-            a = self.speed_gain * (v - float(x[3]))
+            a = self.speed_gain * (v - vx)
             lo, hi = dyn.input_bounds(x)
             return np.array([float(np.clip(a, lo[0], hi[0])), kappa * dyn.wheelbase])
         raise TypeError(f'pure pursuit drives unicycle or Ackermann models, not {type(dyn).__name__}')
