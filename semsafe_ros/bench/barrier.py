@@ -148,7 +148,13 @@ def bench_size(base, size: int, args, show: bool) -> dict:
     build_ms = (time.perf_counter() - t0) * 1e3
     bar.evaluate(P[0])
     _progress(f'{tag}: culled queries', show)
-    culled = timed(lambda i: bar.evaluate(P[i]), len(P))
+    culled, culled_cpu = [], []
+    for p in P:   # wall and thread CPU time: on a shared machine p95 wall is mostly preemption
+        t0, c0 = time.perf_counter(), time.thread_time()
+        bar.evaluate(p)
+        culled_cpu.append((time.thread_time() - c0) * 1e3)
+        culled.append((time.perf_counter() - t0) * 1e3)
+    culled, culled_cpu = np.array(culled), np.array(culled_cpu)
     evaluated = [bar.evaluate(p).evaluated for p in P[:20]]
     kx = np.linspace(0, len(P) - 1, max(1, args.exact_queries)).astype(int)
     _progress(f'{tag}: exact numpy', show)
@@ -183,6 +189,8 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         'size': size, 'exact_numpy_ms': float(np.median(exact)),
         'exact_torch_ms': float(np.median(torch_t)), 'culled_ms': float(np.median(culled)),
         'culled_p95_ms': float(np.percentile(culled, 95)), 'baseline_ms': float(np.median(base_t)),
+        'culled_cpu_ms': float(np.median(culled_cpu)),
+        'culled_cpu_p95_ms': float(np.percentile(culled_cpu, 95)),
         'index_build_ms': build_ms, 'index_update_ms': update_ms,
         'cores': machine()['cores'],
         'total_after_filter': total, 'evaluated_median': float(np.median(evaluated)),
@@ -258,9 +266,10 @@ def run(args):
           f'{args.exact_queries} exact, {args.baseline_queries} baseline (medians, ms); torch '
           f'{results[0]["torch_device"]}, {results[0]["torch_threads"]} thread(s)')
     cols = ['size', 'exact_numpy_ms', 'exact_torch_ms', 'culled_ms', 'culled_p95_ms',
-            'baseline_ms', 'index_build_ms', 'index_update_ms', 'evaluated_median',
+            'culled_cpu_p95_ms', 'baseline_ms', 'index_build_ms', 'index_update_ms', 'evaluated_median',
             'speedup_vs_baseline']
-    heads = ['size', 'exact np', 'exact torch', 'culled', 'culled p95', 'baseline', 'build',
+    heads = ['size', 'exact np', 'exact torch', 'culled', 'culled p95', 'cpu p95', 'baseline',
+             'build',
              'update +5%', 'evaluated', 'speedup']
     print(' '.join(f'{h:>11}' for h in heads))
     for r in results:
