@@ -64,7 +64,7 @@ def test_forward_invariance_on_plant(plant_ply, name):
         s, g = plant_endpoints(rng)
         args = build_parser().parse_args(['simulate', '--dynamics', name, '--map', str(plant_ply),
                                           '--start=' + ','.join(map(str, s)),
-                                          '--goal=' + ','.join(map(str, g)), '--steps', '450'])
+                                          '--goal=' + ','.join(map(str, g)), '--steps', '800'])
         gmap, barrier, dyn, ctl, nominal, x0, goal = build(args)
         log = run_closed_loop(dyn, ctl, barrier.evaluate, nominal, x0, goal, args.steps, args.dt)
         m = log.metrics(planar=not isinstance(dyn, DoubleIntegrator))
@@ -72,7 +72,7 @@ def test_forward_invariance_on_plant(plant_ply, name):
         rho = barrier.min_rho(log.positions)
         assert rho.min() >= m['min_h_s'] - 1e-9
         progress.append(m['goal_progress'])
-    assert np.mean(progress) > 0.7, progress
+    assert np.mean(progress) > 0.9, progress
 
 
 def test_simulate_on_an_empty_map_drives_to_the_goal(tmp_path, capsys):
