@@ -9,6 +9,7 @@ import importlib
 
 BENCHMARKS = {
     'barrier': 'semsafe_ros.bench.barrier',
+    'map': 'semsafe_ros.bench.map_io',
     'qp': 'semsafe_ros.bench.qp',
     'render': 'semsafe_ros.bench.render',
 }
