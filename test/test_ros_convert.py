@@ -189,3 +189,22 @@ def test_command_builders():
         cv.make_ackermann(float('nan'), 0.0)
     with pytest.raises(ValueError):
         cv.make_twist(0.0, float('inf'))
+
+
+def test_foxglove_layout_plots_the_named_fields():
+    """The layout plots JointState entries by index: they must be the ones its labels name."""
+    import json
+    import pathlib
+    import re
+    from semsafe_ros.ros.controller_node import QP_STATE_NAMES
+    layout = json.loads((pathlib.Path(__file__).resolve().parents[1] / 'config' /
+                         'foxglove_layout.json').read_text())
+    names = {'/barrier_state': cv.BARRIER_STATE_NAMES, '/cbf_qp/state': QP_STATE_NAMES}
+    checked = 0
+    for pid, cfg in layout['configById'].items():
+        for p in cfg.get('paths', []):
+            topic, idx = re.fullmatch(r'(/[\w/]+)\.position\[(\d+)\]', p['value']).groups()
+            assert names[topic][int(idx)] == p['label'].replace(' ', '_'), (pid, p)
+            checked += 1
+    assert checked >= 6
+    assert '/camera/color/image_raw' in json.dumps(layout['configById']['Image!camera'])
