@@ -240,23 +240,17 @@ class SafetyBarrier:
                     'min_rho': inf.copy(), 'bound_low': inf.copy(), 'bound_high': inf.copy(),
                     'evaluated': np.zeros(K, np.int64), 'total': self.total, 'beta': beta}
         idx = self.index
-        if chunk is None:  # keep the (K, cells) or (K, N) temporaries to a few tens of MB
-            per = idx.store.n if exact else idx.n_cells
-            chunk = max(1, int(2_000_000 // max(per, 1)))
-        parts = []
-        for k0 in range(0, K, chunk):
-            Pk = P[k0:k0 + chunk]
-            if exact and len(Pk) == 1:      # every row, no gather
-                parts.append(self._softmin(Pk, None, None, np.full(1, -np.inf), beta))
-                continue
-            if exact:
-                n = idx.store.n
-                q = np.repeat(np.arange(len(Pk)), n)
-                rows = np.tile(np.arange(n), len(Pk))
-                log_skipped = np.full(len(Pk), -np.inf)
-            else:
+        if exact:   # one query at a time through the preallocated all-rows path
+            parts = [self._softmin(P[k:k + 1], None, None, np.full(1, -np.inf), beta)
+                     for k in range(K)]
+        else:
+            if chunk is None:  # keep the (K, blocks) temporaries to a few tens of MB
+                chunk = max(1, int(2_000_000 // max(idx.n_blocks + len(idx.loose), 1)))
+            parts = []
+            for k0 in range(0, K, chunk):
+                Pk = P[k0:k0 + chunk]
                 q, rows, log_skipped = idx.select(Pk, beta, self.params.tolerance)
-            parts.append(self._softmin(Pk, q, rows, log_skipped, beta))
+                parts.append(self._softmin(Pk, q, rows, log_skipped, beta))
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         out['total'] = self.total
         out['beta'] = beta
@@ -407,7 +401,7 @@ class SafetyBarrier:
         if self.total == 0:
             return np.full(K, np.inf)
         out = np.full(K, np.inf)
-        chunk = max(1, int(2_000_000 // max(self.index.n_cells, 1)))
+        chunk = max(1, int(2_000_000 // max(self.index.n_blocks + len(self.index.loose), 1)))
         for k0 in range(0, K, chunk):
             Pk = P[k0:k0 + chunk]
             q, rows, rho_hat = self.index.select_min(Pk)
