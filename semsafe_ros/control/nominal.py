@@ -48,6 +48,7 @@ class PurePursuit:
     goal_tolerance: float = 0.05  # stop inside this radius of the goal
     slow_radius: float = 0.5      # speed ramps down linearly inside this radius
     speed_gain: float = 2.0       # Ackermann: a_ref = k (v_target - v)
+    reverse_factor: float = 2.0   # Ackermann: reverse when the target needs > this x kappa_max
 
     def __post_init__(self):
         self.reset()
@@ -108,7 +109,7 @@ class PurePursuit:
             # so a car that can reverse backs up with opposite lock (a multi-point turn) until
             # the target is reachable forward again (with hysteresis).
             if dyn.v_min < 0 and goal_d >= self.goal_tolerance:
-                if abs(kappa) > k_max or abs(alpha) > math.pi / 2:
+                if abs(kappa) > self.reverse_factor * k_max or abs(alpha) > math.pi / 2:
                     self._reversing = True
                 elif abs(kappa) < 0.7 * k_max:
                     self._reversing = False
