@@ -261,3 +261,17 @@ def test_update_with_gaussians_in_new_space(plant_map):
         assert a.min_rho == pytest.approx(e.min_rho, abs=1e-12)
         assert batch['h_s'][k] == pytest.approx(a.h_s, abs=1e-12)
     np.testing.assert_allclose(bar.min_rho(P), batch['min_rho'], atol=1e-12)
+
+
+def test_grow_from_empty_and_shrink():
+    rng = np.random.default_rng(9)
+    gmap = random_map(rng, 500)
+    bar = SafetyBarrier(GaussianMap.empty())
+    bar.update(gmap.subset(np.arange(300)))
+    bar.update(gmap)                                 # delta > 25 %: rebuilt
+    ref = SafetyBarrier(gmap)
+    for p in rng.uniform(-1.2, 1.2, (5, 3)):
+        a, e = bar.evaluate(p), ref.evaluate(p, exact=True)
+        assert a.bound_low <= e.h_s + 1e-12 <= a.bound_high + 2e-12
+    bar.update(gmap.subset(np.arange(100)))          # shrank: rebuilt
+    assert bar.total == SafetyBarrier(gmap.subset(np.arange(100))).total
