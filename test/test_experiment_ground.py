@@ -39,3 +39,16 @@ def test_semantic_experiment_quick(tmp_path):
     assert all(np.isfinite(r['path_length']) and r['steps'] > 0 for r in res)
     assert (out / 'semantic_trajectories.png').stat().st_size > 0
     assert '| scene | safety |' in (out / 'table.md').read_text()
+
+
+@pytest.mark.slow
+def test_ackermann_experiment_quick(tmp_path):
+    from semsafe_ros.experiments import ackermann
+    out = tmp_path / 'ackermann'
+    ackermann.main(out_dir=str(out), quick=True, steps=200, contour_resolution=0.4,
+                   progress=lambda m: None)
+    res = json.loads((out / 'results.json').read_text())['results']
+    assert len(res) == 1 and res[0]['steps'] > 0 and np.isfinite(res[0]['min_h_s'])
+    assert not res[0]['collided']
+    for f in ('ackermann_trajectories.png', 'ackermann_signals.png'):
+        assert (out / f).stat().st_size > 0

@@ -12,6 +12,7 @@ import importlib
 EXPERIMENTS = {
     'safety-table': 'semsafe_ros.experiments.safety_table',
     'semantic': 'semsafe_ros.experiments.semantic',
+    'ackermann': 'semsafe_ros.experiments.ackermann',
 }
 
 
