@@ -275,3 +275,13 @@ def test_grow_from_empty_and_shrink():
         assert a.bound_low <= e.h_s + 1e-12 <= a.bound_high + 2e-12
     bar.update(gmap.subset(np.arange(100)))          # shrank: rebuilt
     assert bar.total == SafetyBarrier(gmap.subset(np.arange(100))).total
+
+
+def test_geometric_covariance_rows_match_the_map(plant_map):
+    from semsafe_ros.safety.avar import sym6_to_matrices
+    from semsafe_ros.safety.barrier import geometric_sym6
+    g = plant_map.subset(np.arange(2000))
+    g.quats = g.quats / np.linalg.norm(g.quats, axis=1, keepdims=True)
+    g.invalidate()
+    np.testing.assert_allclose(sym6_to_matrices(geometric_sym6(g.quats, g.log_scales)),
+                               g.geometric_covariance(), rtol=1e-9, atol=1e-15)

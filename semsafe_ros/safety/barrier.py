@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty, quat_to_rotmat, sigmoid
+from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty, sigmoid
 
 from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
@@ -112,12 +112,8 @@ def gaussian_rows(gmap: GaussianMap, rows: np.ndarray, params: BarrierParams):
     Computed from the rows alone (no full-map temporaries), so updates stay cheap."""
     rows = np.asarray(rows, dtype=np.int64)
     means = gmap.means[rows]
-    R = quat_to_rotmat(gmap.quats[rows])
     ls = gmap.log_scales[rows]
-    s2 = np.exp(2.0 * ls)
-    RS = R * s2[:, None, :]
-    # Sigma_geo = R diag(s^2) R^T, straight into the 6 unique entries
-    s6 = np.stack([np.einsum('nj,nj->n', RS[:, a, :], R[:, b, :]) for a, b in SYM6], axis=1)
+    s6 = geometric_sym6(gmap.quats[rows], ls)
     unc = params.uncertainty
     if gmap.info is None:
         tr_pos = np.full(len(rows), 3.0 * unc.prior_var)
@@ -132,6 +128,25 @@ def gaussian_rows(gmap: GaussianMap, rows: np.ndarray, params: BarrierParams):
         raise ValueError('GaussianMap.kappa must be > 0 (smaller = more hazardous)')
     smax = smax_bound(np.exp(ls.max(axis=1)) if len(rows) else np.zeros(0), tr_pos)
     return means, s6, np.asarray(kappa, dtype=np.float64), smax
+
+
+def geometric_sym6(quats: np.ndarray, log_scales: np.ndarray) -> np.ndarray:
+    """Sigma_geo = R diag(exp(2 log_s)) R^T as (N, 6) SYM6 entries, straight from the
+    (normalised) quaternions: no (N, 3, 3) temporaries (10x faster than einsum on 3x3s)."""
+    q = np.asarray(quats, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    R = ((1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)),
+         (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)),
+         (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)))
+    s2 = np.exp(2.0 * np.asarray(log_scales, dtype=np.float64))
+    out = np.empty((len(q), 6))
+    for k, (a, b) in enumerate(SYM6):
+        out[:, k] = (R[a][0] * R[b][0] * s2[:, 0] + R[a][1] * R[b][1] * s2[:, 1]
+                     + R[a][2] * R[b][2] * s2[:, 2])
+    return out
 
 
 def _opaque(gmap: GaussianMap, rows: np.ndarray, opacity_min: float) -> np.ndarray:
