@@ -122,3 +122,24 @@ def heldout_depth_error(gmap, frames: Iterable, camera, device=None) -> dict:
             'mean_abs_error_m': float(e.mean()) if len(e) else None,
             'p90_abs_error_m': float(np.quantile(e, 0.9)) if len(e) else None,
             'coverage': covered / valid_total, 'per_frame': per_frame}
+
+
+def evaluate_map(gmap, seq, camera, mapped_indices, holdout_every: int = 0, stride: int = 1,
+                 naive_voxel: float = 0.03, naive_every: int = 10, within: float = 0.03) -> dict:
+    """All issue-5 map metrics for a map built from ``mapped_indices`` of ``seq``.
+
+    The TSDF reference and the naive baseline use exactly the mapped frames;
+    held-out frames are ``i % holdout_every == 0`` within the stride's frames.
+    """
+    mesh = tsdf_reconstruction((seq.frame(i) for i in mapped_indices), camera)
+    out = {'tsdf_triangles': len(mesh.triangles),
+           'gaussian_map': surface_accuracy(gmap.means, mesh, within),
+           'naive_map': surface_accuracy(
+               naive_map((seq.frame(i) for i in mapped_indices), camera, naive_voxel, naive_every),
+               mesh, within)}
+    out['naive_map']['settings'] = f'depth points of every {naive_every}th mapped frame, ' \
+                                   f'voxel-downsampled at {naive_voxel} m'
+    if holdout_every and holdout_every > 0:
+        held = [i for i in range(0, len(seq), stride) if i % holdout_every == 0]
+        out['heldout_depth'] = heldout_depth_error(gmap, (seq.frame(i) for i in held), camera)
+    return out

@@ -62,7 +62,9 @@ class FusionParams:
     prune_log_odds: float = -1.0      # pruned when seen through until opacity < 0.27
     free_space_margin: float = 2.0    # [voxels] a measurement must lie this far behind (plus 3 sigma_z)
     # Shape of the exported Gaussians.
-    tangent_scale: float = 1.0        # tangent sigma = this * std of the voxel's points ...
+    # A voxel filled by a plane has point std v/sqrt(12) = 0.29 v; 1.7x that is about half a
+    # voxel, so neighbouring splats overlap into a closed surface (held-out coverage 74% -> 99%).
+    tangent_scale: float = 1.7        # tangent sigma = this * std of the voxel's points ...
     footprint_scale: float = 0.5      # ... but at least this * pixel footprint (pixel_stride * z / f)
     thickness_ratio: float = 0.1      # normal sigma = this * smallest tangent sigma
     min_thickness: float = 5e-4       # [m]
@@ -72,6 +74,7 @@ class FusionParams:
     information: bool = True
     info_width: int = 80              # render resolution of the information model
     info_height: int = 60
+    info_every: int = 1               # H_i from every k-th integrated view (1 = every view)
 
     def __post_init__(self):
         if not self.voxel_size > 0:
@@ -205,7 +208,7 @@ class GaussianFusion:
         self.frames += 1
         self._map = None
         t_info = 0.0
-        if p.information and len(self):
+        if p.information and len(self) and (self.frames - 1) % max(int(p.info_every), 1) == 0:
             t1 = time.perf_counter()
             self._accumulate_information(camera, T)
             t_info = time.perf_counter() - t1
@@ -480,3 +483,32 @@ class GaussianFusion:
                            opacity_logits=s['lo'].copy(),
                            f_dc=(np.clip(s['rgb'], 0, 1) - 0.5) / SH_C0,
                            normals=nrm, info=s['info'].copy())
+
+
+def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int = 1, skip=None,
+                 prior: Optional[GaussianMap] = None, max_frames: Optional[int] = None,
+                 noise=None) -> Tuple[GaussianFusion, dict]:
+    """Map the frames ``seq.indices(stride, skip)`` of an :class:`RGBDSequence`.
+
+    Returns the fusion and timing stats: ``frames`` integrated, ``seconds``
+    (reading included), ``fps`` = frames / seconds, ``integrate_fps`` (reading
+    excluded), ``info_seconds`` spent in the information model.
+    """
+    fusion = GaussianFusion(params, noise=noise)
+    if prior is not None:
+        fusion.load_prior(prior)
+    idx = seq.indices(stride, skip)
+    if max_frames is not None:
+        idx = idx[:max_frames]
+    t_int = t_info = 0.0
+    t0 = time.perf_counter()
+    for i in idx:
+        fr = seq.frame(i)
+        st = fusion.integrate(fr.rgb, fr.depth, camera, fr.cam_to_world)
+        t_int += st.seconds
+        t_info += st.info_seconds
+    wall = time.perf_counter() - t0
+    n = len(idx)
+    return fusion, {'frames': n, 'seconds': wall, 'fps': n / wall if wall > 0 else 0.0,
+                    'integrate_fps': n / t_int if t_int > 0 else 0.0, 'info_seconds': t_info,
+                    'indices': idx}

@@ -1,0 +1,95 @@
+"""`semsafe map`: fuse a recorded RGB-D sequence into an attributed Gaussian map PLY."""
+import argparse
+
+
+def add_parser(sub):
+    p = sub.add_parser('map', help='map a recorded RGB-D sequence into a Gaussian map PLY',
+                       description='Incrementally fuse colour + depth frames with known camera-to-'
+                                   'world poses into a Gaussian map (with per-Gaussian position '
+                                   'information info_*) and write it as a 3DGS PLY.',
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--color', required=True, help="colour images, a quoted glob: 'DIR/*.jpg'")
+    p.add_argument('--depth', required=True, help="depth images, a quoted glob: 'DIR/*.png'")
+    p.add_argument('--poses', required=True,
+                   help="pose file, or a quoted glob of per-frame 4x4 files for matrix-per-frame")
+    p.add_argument('--pose-format', default='open3d-log',
+                   choices=['open3d-log', 'tum', 'matrix-per-frame'])
+    p.add_argument('--intrinsics', required=True, help='fx,fy,cx,cy in pixels')
+    p.add_argument('--depth-scale', type=float, default=1000.0,
+                   help='integer depth units per metre (float depth images are metres)')
+    p.add_argument('--stride', type=int, default=1, help='integrate every N-th frame')
+    p.add_argument('--out', required=True, help='output PLY')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--prior', default=None, help='prior 3DGS PLY to continue mapping on')
+    p.add_argument('--voxel-size', type=float, default=0.03, help='[m] one Gaussian per voxel')
+    p.add_argument('--pixel-stride', type=int, default=4, help='use every k-th pixel')
+    p.add_argument('--min-depth', type=float, default=0.1, help='[m]')
+    p.add_argument('--max-depth', type=float, default=6.0, help='[m]')
+    p.add_argument('--max-gaussians', type=int, default=500_000, help='map size budget')
+    p.add_argument('--no-information', action='store_true',
+                   help='skip the per-view information H_i (faster; info_* stay zero)')
+    p.add_argument('--info-every', type=int, default=1,
+                   help='accumulate H_i from every k-th integrated view (1 = every view)')
+    p.add_argument('--max-frames', type=int, default=None, help='stop after this many frames')
+    p.add_argument('--holdout-every', type=int, default=0,
+                   help='leave out every N-th frame (index %% N == 0) for --evaluate')
+    p.add_argument('--evaluate', action='store_true',
+                   help='also score the map: accuracy against an Open3D TSDF of the mapped '
+                        'frames, the naive voxel-downsampled baseline, and (with '
+                        '--holdout-every) rendered depth on the held-out frames')
+    p.set_defaults(func=run)
+    return p
+
+
+def build(args):
+    """(sequence, camera, FusionParams, skip) from the parsed arguments."""
+    from semsafe_ros.mapping.frames import RGBDSequence
+    from semsafe_ros.mapping.fusion import FusionParams
+    from semsafe_ros.render.camera import PinholeCamera
+    if args.stride < 1:
+        raise ValueError(f'--stride must be >= 1, got {args.stride}')
+    seq = RGBDSequence(args.color, args.depth, args.poses, args.pose_format, args.depth_scale,
+                       args.min_depth, args.max_depth)
+    h, w = seq.frame(0).depth.shape
+    camera = PinholeCamera.from_intrinsics_string(args.intrinsics, w, h)
+    params = FusionParams(voxel_size=args.voxel_size, pixel_stride=args.pixel_stride,
+                          min_depth=args.min_depth, max_depth=args.max_depth,
+                          depth_scale=args.depth_scale, max_gaussians=args.max_gaussians,
+                          information=not args.no_information, info_every=args.info_every)
+    k = args.holdout_every
+    skip = (lambda i: i % k == 0) if k and k > 0 else None
+    return seq, camera, params, skip
+
+
+def run(args):
+    import json
+    import resource
+
+    from semsafe_ros.map import read_ply, write_ply
+    from semsafe_ros.mapping.fusion import map_sequence
+
+    seq, camera, params, skip = build(args)
+    prior = read_ply(args.prior) if args.prior else None
+    fusion, st = map_sequence(seq, camera, params, args.stride, skip, prior, args.max_frames)
+    gmap = fusion.map
+    write_ply(args.out, gmap)
+    out = {'frames': st['frames'], 'gaussians': len(gmap), 'fps': round(st['fps'], 2),
+           'integrate_fps': round(st['integrate_fps'], 2), 'seconds': round(st['seconds'], 3),
+           'info_seconds': round(st['info_seconds'], 3), 'stride': args.stride,
+           'sequence_frames': len(seq), 'tentative': fusion.tentative,
+           'prior_gaussians': 0 if prior is None else len(prior),
+           'map_megabytes': round(sum(getattr(gmap, n).nbytes for n in gmap.array_names()
+                                      if getattr(gmap, n) is not None) / 2**20, 2),
+           'peak_rss_megabytes': round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+           'information': params.information, 'info_every': params.info_every, 'voxel_size': params.voxel_size,
+           'pixel_stride': params.pixel_stride, 'out': args.out}
+    if args.evaluate:
+        from semsafe_ros.mapping.evaluation import evaluate_map
+        out['evaluation'] = evaluate_map(gmap, seq, camera, st['indices'],
+                                         holdout_every=args.holdout_every, stride=args.stride)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f'{k:>20}: {v}')
+    return 0
