@@ -11,11 +11,13 @@ Two evaluation modes:
   picks the Gaussians whose soft-min mass is not provably negligible; the
   skipped mass is bounded, giving ``bound_low <= exact h_s <= bound_high``
   with ``bound_high - bound_low <= tolerance``. Controllers use ``bound_low``.
-* exact: every Gaussian's clearance enters the sum (``bound_low == bound_high``).
+* exact: every Gaussian's clearance is computed; exponentials are taken for
+  those within ``(40 + log n)/beta`` of the minimum and the rest (total below
+  e^-40 relative, i.e. below double precision) is bounded in ``bound_low``, so
+  the interval has width ~1e-20.
 
 In both modes, derivative terms of Gaussians whose soft-min weight is below
-``DERIV_WEIGHT_FLOOR`` (1e-30) of the largest are dropped: their contribution
-is far below double precision.
+``DERIV_WEIGHT_FLOOR`` (1e-14) are dropped (total effect below 1e-14 n |g|).
 
 The beta rule (docs/safety.md): unless ``beta`` is given,
 ``beta = log(M) / margin`` with M the number of Gaussians that pass the
