@@ -43,7 +43,8 @@ def test_replay_real_bag_through_the_graph(tmp_path):
     # the map grows, labels arrive
     assert s['map']['grew'] and s['map']['gaussians_last'] > 2000
     assert s['labelled_map']['messages'] >= 2 and s['labelled_map']['fields_present']
-    assert s['barrier_state']['messages'] > 50 and s['barrier_state']['rejected'] == 0
+    # (a loaded 2-core machine drops best-effort odometry: not every pose gets a state)
+    assert s['barrier_state']['messages'] > 20 and s['barrier_state']['rejected'] == 0
     # commands at the configured rate (20 Hz; loose, the CPU is shared)
     assert 15.0 < s['commands']['rate_hz'] < 25.0
     assert s['commands']['qp_solved'] > 20
