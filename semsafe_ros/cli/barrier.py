@@ -60,7 +60,7 @@ def run(args):
     if args.json:
         print(json.dumps(out))
     else:
-        print(f'h_s        {v.h_s:.6g}   certified [{v.bound_low:.6g}, {v.bound_high:.6g}]')
+        print(f'h_s        {v.h_s:.8g}   certified [{v.bound_low:.8g}, {v.bound_high:.8g}]')
         print(f'min rho    {v.min_rho:.6g}   beta {v.beta:.4g}')
         print(f'grad       {" ".join(f"{x:.6g}" for x in v.grad)}')
         for row in v.hessian:
