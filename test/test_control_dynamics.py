@@ -12,6 +12,7 @@ MODELS = [
     (DoubleIntegrator(a_max=2.0), np.array([0.1, -0.2, 0.3, 0.4, -0.1, 0.2]), np.array([0.5, -1.0, 0.3])),
     (Unicycle(v_max=1.0, z=0.3), np.array([0.2, -0.1, 0.7]), np.array([0.6, -0.9])),
     (Ackermann(z=0.3), np.array([0.2, -0.1, 0.7, 0.6]), np.array([0.5, 0.3])),
+    (Ackermann(z=0.3), np.array([-0.3, 0.4, 2.5, -0.25]), np.array([0.4, -0.35])),   # reversing
 ]
 
 
