@@ -13,6 +13,10 @@ height band |z| <= 0.1, inflation 0.1), random free start/goal pairs; median
 and p99 plan time (A* + smoothing) for the optimal (weight 1) and the default
 weighted (1.5) heuristic, plus the full grid build and an incremental update
 (+1 % Gaussians).
+
+``--crossings N``: N random closed-loop crossings of the plant per model
+through ``semsafe simulate``'s setup (start on a ~1-unit circle, goal on the
+far side, 1000 steps): min_h_s and whether the goal was reached.
 """
 import argparse
 
@@ -24,6 +28,9 @@ def add_parser(sub):
     p.add_argument('--plans', type=int, default=40, help='A* queries per heuristic weight (default 40)')
     p.add_argument('--map', default=None, help='splat (default: shared plant.ply)')
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--crossings', type=int, default=0,
+                   help='also run N random closed-loop crossings of the plant per model through '
+                        '`semsafe simulate` (min_h_s, goal progress; default 0: skip)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -144,6 +151,36 @@ def bench_astar(gmap, plans: int, seed: int) -> dict:
     return out
 
 
+def bench_crossings(map_path, n: int, seed: int, steps: int = 1000) -> list:
+    """Random crossings: start on a ~1-unit circle around the plant, goal on the far side."""
+    import numpy as np
+
+    from semsafe_ros.cli import build_parser
+    from semsafe_ros.cli.simulate import build
+    from semsafe_ros.control.closed_loop import run_closed_loop
+    from semsafe_ros.control.dynamics import DoubleIntegrator
+
+    out = []
+    for name in ('double-integrator', 'unicycle', 'ackermann'):
+        rng = np.random.default_rng(seed)
+        runs = []
+        for _ in range(n):
+            a = rng.uniform(0, 2 * np.pi)
+            s = [np.cos(a), np.sin(a), rng.uniform(-0.2, 0.2)]
+            g = [-np.cos(a) + rng.uniform(-0.2, 0.2), -np.sin(a) + rng.uniform(-0.2, 0.2), s[2]]
+            args = build_parser().parse_args(
+                ['simulate', '--dynamics', name, '--map', str(map_path), '--steps', str(steps),
+                 '--start=' + ','.join(map(str, s)), '--goal=' + ','.join(map(str, g))])
+            gmap, barrier, dyn, ctl, nominal, x0, goal = build(args)
+            log = run_closed_loop(dyn, ctl, barrier.evaluate, nominal, x0, goal, args.steps, args.dt)
+            m = log.metrics(planar=not isinstance(dyn, DoubleIntegrator))
+            runs.append({k: m[k] for k in ('min_h_s', 'goal_progress', 'qp_failures', 'steps', 'reached_goal')})
+        out.append({'dynamics': name, 'runs': runs,
+                    'min_h_s': min(r['min_h_s'] for r in runs),
+                    'reached': sum(r['reached_goal'] for r in runs)})
+    return out
+
+
 def run(args):
     import json
 
@@ -152,9 +189,12 @@ def run(args):
 
     if args.samples < 1 or args.plans < 1:
         raise ValueError('--samples and --plans must be >= 1')
-    gmap = read_ply(args.map or default_splat())
+    map_path = args.map or default_splat()
+    gmap = read_ply(map_path)
     res = {'machine': machine(), 'map_gaussians': len(gmap), 'qp': bench_qp(gmap, args.samples, args.seed),
            'astar': bench_astar(gmap, args.plans, args.seed)}
+    if args.crossings > 0:
+        res['crossings'] = bench_crossings(map_path, args.crossings, args.seed)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -175,4 +215,7 @@ def run(args):
         r = a[w]
         print(f"  A* {w}: median {r['median_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, "
               f"expanded {r['expanded_median']:.0f}, found {r['found']}/{r['plans']}")
+    for c in res.get('crossings', []):
+        hs = ', '.join(f"{r['min_h_s']:.3f}" for r in c['runs'])
+        print(f"  crossings {c['dynamics']}: min_h_s [{hs}], reached {c['reached']}/{len(c['runs'])}")
     return 0
