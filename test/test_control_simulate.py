@@ -85,3 +85,13 @@ def test_simulate_on_an_empty_map_drives_to_the_goal(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res['min_h_s'] is None and res['min_rho'] is None      # no obstacle: +inf -> null
     assert res['qp_failures'] == 0 and res['goal_progress'] > 0.95
+
+
+def test_bench_qp_runs_and_reports(plant_ply, capsys):
+    rc = main(['bench', 'qp', '--samples', '30', '--plans', '3', '--map', str(plant_ply), '--json'])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = [r for r in res['qp'] if 'dynamics' in r]
+    assert len(rows) == 6 and all(r['step']['median_ms'] > 0 for r in rows)
+    assert res['astar']['grid'] == [200, 200] and res['astar']['weight_1.5']['found'] == 3
+    assert res['machine']['cores'] >= 1
