@@ -24,9 +24,14 @@ gaussian_mapper:
 
 semantic_labeler:
   ros__parameters:
-    annotation_file: ''
-    class_table: ''
-    default_kappa: 1.0
+    annotation_file: ''      # JSON boxes (semsafe_ros.mapping.semantics.load_boxes)
+    class_images: false      # true: label from camera/class/image_raw
+    class_table: ''          # '' = config/semantics.yaml
+    default_kappa: 1.0       # geometry-only kappa
+    camera_extrinsic: [0.0, 0.0, 0.0, 0.5, -0.5, 0.5, -0.5]
+    sync_tolerance: 0.02
+    max_views: 10
+    label_rate_hz: 1.0
 
 barrier_node:
   ros__parameters:

@@ -273,3 +273,57 @@ def test_mapper_survives_bad_frames(icl_dir):
         assert g.got['map/gaussians'][-1][1].width == len(mapper.fusion)
     finally:
         g.close()
+
+
+def test_labeler_boxes_and_class_images(plant_map, tmp_path):
+    """Boxes label what they contain, class-id images label what the camera saw, and the
+    labelled map carries kappa from the class table; bad class images are rejected."""
+    import json
+
+    from sensor_msgs.msg import PointCloud2
+
+    semantics = pytest.importorskip('semsafe_ros.mapping.semantics')
+    ClassTable = semantics.ClassTable
+    from semsafe_ros.ros.labeler_node import SemanticLabelerNode
+    sub = plant_map.subset(np.arange(0, len(plant_map), 20))
+    cloud = cv.map_to_cloud(sub, 1.0, 'map')
+    table = ClassTable.default()
+    person = table.id_for_label('person')
+    boxes = tmp_path / 'boxes.json'
+    boxes.write_text(json.dumps([{'label': 'person', 'center': [0, 0.25, 0],
+                                  'size': [1, 0.5, 1]}]))
+    g = Graph('labeler')
+    try:
+        lab = g.add(SemanticLabelerNode, annotation_file=str(boxes))
+        g.listen('map/labelled', PointCloud2, MAP_QOS)
+        lab.on_map(cloud)
+        assert g.wait_for(lambda: g.got['map/labelled'], timeout=10)
+        out = cv.cloud_to_map(g.got['map/labelled'][-1][1])
+        inside = sub.means[:, 1] >= 0.0
+        assert (out.class_id[inside] == person).all()
+        assert (out.class_id[~inside] == table.unknown_id).all()
+        np.testing.assert_allclose(out.kappa[inside], table.kappa(person, 1.0))
+        g.remove(lab)
+        # class images: a camera 1.2 in front of the plant, every pixel says "person"
+        lab = g.add(SemanticLabelerNode, class_images=True, sync_tolerance=0.05)
+        g.got['map/labelled'].clear()
+        model = cv.CameraModel(160, 120, 131.25, 131.25, 79.5, 59.5)
+        lab.on_info(cv.make_camera_info(model))
+        lab.on_odom(odom_msg(-1.2, 0.0, 0.0, 0.0, 0.0, 3.0))  # base at -1.2 looking along +x
+        lab.on_map(cloud)
+        bad = cv.array_to_image(np.zeros((120, 160, 3), np.uint8), 'rgb8', cv.sec_to_stamp(3.0))
+        lab.on_class(bad)
+        assert lab.diag.counters['class_images_rejected'] == 1
+        img = cv.array_to_image(np.full((120, 160), person, np.uint8), 'mono8',
+                                cv.sec_to_stamp(3.0))
+        lab.last_label = -1e9
+        lab.on_class(img)
+        assert lab.diag.counters['class_views'] == 1
+        assert g.wait_for(lambda: len(g.got['map/labelled']) >= 2, timeout=10)
+        out = cv.cloud_to_map(g.got['map/labelled'][-1][1])
+        seen = out.class_id == person
+        assert seen.sum() > 0.1 * len(out)          # the side facing the camera
+        assert (out.confidence[seen] > 0).all()
+        assert (out.class_id[~seen] == table.unknown_id).all()
+    finally:
+        g.close()
