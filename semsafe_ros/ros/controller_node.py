@@ -260,6 +260,8 @@ class CbfControllerNode(Node):
         self.diag.set('control_ms_median', lat['median'])
         self.diag.set('control_ms_p99', lat['p99'])
         self.diag.set('speed_cmd', speed)
+        self.diag.set('odom_age_ms', vals['odom_age_ms'])
+        self.diag.set('barrier_age_ms', vals['barrier_age_ms'])
         self.diag.set('h_s_corrected', h_corr)
         if stop:
             self.diag.status(Diagnostics.ERROR, f'stopped: {self.stopped_reason}')
