@@ -466,9 +466,9 @@ class CellIndex:
         cells = self._cell_ids(means)
         rad = self.c_eps * np.asarray(smax, float) + self.robot_radius
         self._widen(cells, means, rad, np.asarray(kappa, float))
-        np.add.at(self.count, cells, 1.0)
+        self.count += np.bincount(cells, minlength=self.n_cells)
         blk = self.cell_block[cells]
-        np.add.at(self.b_count, blk[blk >= 0], 1.0)
+        self.b_count += np.bincount(blk[blk >= 0], minlength=self.n_blocks)
         # Rewrite the delta segment (old delta rows + new rows) sorted by cell.
         n0 = st.n
         st.reserve(n0 + k)
