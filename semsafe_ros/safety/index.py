@@ -17,6 +17,11 @@ when p is outside the inflated box (then ``m_i - c s_i - r_rob >= m_i - R_i
 negligible and report the sum of the skipped bounds (see barrier.py and
 docs/safety.md for the interval this gives).
 
+Two levels: cells are grouped in blocks of BLOCK^3 cells with the same kind
+of bounds, so a query scans the few hundred blocks, then the cells of the
+blocks it cannot skip (cells created by incremental updates, outside any
+block, are scanned directly until the next rebuild).
+
 Storage: per-Gaussian rows (mean, covariance, kappa, smax, a log-weight that
 is -inf for rows that no longer count) live in one store; a *main* segment
 sorted by cell and a *delta* segment (rows appended since the last build,
@@ -34,8 +39,6 @@ from .avar import S2_FLOOR, clearance_terms
 
 _OFF = 1 << 20          # per-axis offset so cell keys of grown maps stay non-negative
 _BITS = 21
-
-
 BLOCK = 4               # cells per block edge (the coarse level of the two-level index)
 
 
