@@ -21,9 +21,15 @@ def write_results(results_root, docs_path) -> str:
     docs = pathlib.Path(docs_path)
     fig_dir = docs.parent / 'results'
     parts = [HEADER]
-    for d in sorted(p for p in root.iterdir() if (p / 'table.md').exists()) if root.exists() else []:
+    dirs = sorted(p for p in root.iterdir() if (p / 'table.md').exists()
+                  or (p / 'partial.md').exists()) if root.exists() else []
+    for d in dirs:
         meta = json.loads((d / 'results.json').read_text()) if (d / 'results.json').exists() else {}
-        text = (d / 'table.md').read_text()
+        if (d / 'table.md').exists():
+            text = (d / 'table.md').read_text()
+        else:   # a run stopped before it finished: its partial table, marked as such
+            text = (f'## {d.name} (incomplete run)\n\n'
+                    + (d / 'partial.md').read_text())
         for fig in meta.get('figures', []):
             dst = fig_dir / d.name
             dst.mkdir(parents=True, exist_ok=True)
