@@ -22,7 +22,6 @@ the first camera's optical frame, y down), which makes yaw meaningful.
 from __future__ import annotations
 
 import argparse
-import math
 import pathlib
 import sys
 

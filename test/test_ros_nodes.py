@@ -209,7 +209,6 @@ def test_mapper_survives_bad_frames(icl_dir):
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
     from semsafe_ros.ros.bag import iter_bag
-    from semsafe_ros.ros.common import SENSOR_QOS
     from semsafe_ros.ros.mapper_node import GaussianMapperNode
     from test_ros_bag import ICL_BAG
     cls = {'/odom': Odometry, '/camera/color/image_raw': Image,

@@ -10,7 +10,6 @@ writes); both are read. Writing to ``X.mcap`` gives a single file.
 """
 from __future__ import annotations
 
-import os
 import pathlib
 import queue
 import shutil
@@ -18,7 +17,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Dict, Iterable, Iterator, List, Optional, Sequence
+from typing import Dict, Iterable, Iterator, Optional, Sequence
 
 # Not in rosbags' built-in Jazzy store (ackermann_msgs is not a core package).
 _EXTRA_MSGS = {

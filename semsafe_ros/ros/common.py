@@ -20,7 +20,7 @@ SENSOR_QOS = qos_profile_sensor_data
 LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                         reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
-# Maps (and goals, plans): reliable and transient-local, so a node that starts late gets the last one.
+# Maps (and goals, plans): reliable, transient-local: a node that starts late gets the last one.
 MAP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

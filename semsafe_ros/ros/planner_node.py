@@ -9,7 +9,6 @@ barrier node and the controller get it whenever they start.
 """
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
