@@ -75,6 +75,28 @@ class TorchBarrier:
             - self.robot_radius
         return rho if kappa is None else rho * kappa
 
+    def _buf(self, k, rows=None):
+        """Reused work tensors: fresh large temporaries cost allocation and page faults."""
+        bufs = self.__dict__.setdefault('_bufs', {})
+        shape = (rows, self.total) if rows else (self.total,)
+        key = (k, shape)
+        if key not in bufs:
+            bufs[key] = torch.empty(shape, dtype=self.dtype, device=self.device)
+        return bufs[key]
+
+    def _rho_inplace(self, r, t):
+        S = self.s6
+        q = torch.mul(S[3], r[1], out=self._buf(2))        # cross terms first
+        q.addcmul_(S[4], r[2]).mul_(r[0])
+        tmp = torch.mul(S[5], r[1], out=self._buf(3)).mul_(r[2])
+        q.add_(tmp).mul_(2.0)
+        for k in range(3):
+            torch.mul(S[k], r[k], out=tmp).mul_(r[k])
+            q.add_(tmp)
+        q.div_(t).clamp_(min=S2_FLOOR).sqrt_().mul_(self.c_eps)
+        rho = torch.sqrt(t, out=self._buf(4)).sub_(q).sub_(self.robot_radius)
+        return rho if self.kappa is None else rho.mul_(self.kappa)
+
     @torch.no_grad()
     def evaluate(self, p) -> dict:
         """h_s, grad (3,), hessian (3,3), min_rho, bound_low at one position (numpy outputs)."""
@@ -86,13 +108,16 @@ class TorchBarrier:
                     'min_rho': np.inf, 'bound_low': np.inf}
         beta, c = self.beta, self.c_eps
         pt = torch.as_tensor(p, dtype=self.dtype, device=self.device)
-        r = pt[:, None] - self.means
-        t = (r * r).sum(dim=0)
+        r = torch.sub(pt[:, None], self.means, out=self._buf(0, 3))
+        t = torch.mul(r[0], r[0], out=self._buf(1))
+        t.addcmul_(r[1], r[1]).addcmul_(r[2], r[2])
         close = t < M_FLOOR * M_FLOOR
         if bool(close.any()):
             fix = torch.tensor([[M_FLOOR], [0.0], [0.0]], dtype=self.dtype, device=self.device)
             r = torch.where(close[None, :], fix, r)
-        rho = self._rho(r, self.s6, self.kappa)
+            rho = self._rho(r, self.s6, self.kappa)
+        else:
+            rho = self._rho_inplace(r, t)
         n = rho.numel()
         mn = rho.min()
         cut_z = 40.0 + float(np.log(n))
