@@ -285,3 +285,25 @@ def test_geometric_covariance_rows_match_the_map(plant_map):
     g.invalidate()
     np.testing.assert_allclose(sym6_to_matrices(geometric_sym6(g.quats, g.log_scales)),
                                g.geometric_covariance(), rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.slow
+def test_two_million_gaussians_on_a_plane():
+    """Large M with many near-equal clearances: the worst case for the soft-min."""
+    n_side = 1414
+    u = np.linspace(-1.0, 1.0, n_side)
+    X, Y = np.meshgrid(u, u)
+    n = X.size
+    means = np.stack([X.ravel(), Y.ravel(), np.zeros(n)], axis=1)
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    log_scales = np.tile(np.log([1e-3, 1e-3, 1e-4]), (n, 1))
+    gmap = GaussianMap(means, quats, log_scales, np.full(n, 3.0), np.zeros((n, 3)))
+    bar = SafetyBarrier(gmap)
+    assert bar.total == n
+    for p in ([0.1, -0.2, 0.2], [0.0, 0.0, 0.052], [0.5, 0.5, -0.4], [3.0, 0.0, 0.1]):
+        cu, ex = bar.evaluate(p), bar.evaluate(p, exact=True)
+        assert np.isfinite(ex.h_s) and np.isfinite(ex.hessian).all()
+        assert ex.min_rho - bar.params.margin - 1e-12 <= ex.h_s <= ex.min_rho + 1e-12
+        assert cu.bound_low <= ex.h_s + 1e-12 <= cu.bound_high + 2e-12
+        assert cu.min_rho == pytest.approx(ex.min_rho, abs=1e-12)
+        assert cu.evaluated < n
