@@ -10,6 +10,8 @@ Gaussian + piqp), plus index build and incremental update (+5 %) times.
 """
 import argparse
 
+from semsafe_ros.bench.common import machine
+
 DEFAULT_SIZES = '100000,200000,300000,500000,1000000'
 
 
@@ -98,21 +100,6 @@ def trajectory(gmap, n: int, seed: int = 0, spacing: float = 1.6):
     z = zc + 0.5 * spacing * np.sin(2 * np.pi * s * max(1.0, (hi[0] - lo[0]) / spacing))
     y = 0.5 * (lo[1] + hi[1]) + 0.15 * np.sin(7 * np.pi * s + rng.uniform(0, np.pi))
     return np.stack([x, y, z], axis=1)
-
-
-def machine() -> dict:
-    import os
-    import platform
-    cpu = platform.processor() or ''
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith('model name'):
-                    cpu = line.split(':', 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {'cores': os.cpu_count(), 'cpu': cpu}
 
 
 def _progress(msg: str, enabled: bool):

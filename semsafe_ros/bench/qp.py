@@ -20,6 +20,8 @@ far side, 1000 steps): min_h_s and whether the goal was reached.
 """
 import argparse
 
+from semsafe_ros.bench.common import machine
+
 
 def add_parser(sub):
     p = sub.add_parser('qp', help='benchmark one CBF-QP step and A* planning',
@@ -34,26 +36,6 @@ def add_parser(sub):
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
-
-
-def machine() -> dict:
-    import os
-    import platform
-    cpu = platform.processor() or ''
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith('model name'):
-                    cpu = line.split(':', 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float('nan')
-    return {'cpu': cpu, 'cores': os.cpu_count(), 'loadavg_1min': round(load, 2),
-            'python': platform.python_version()}
 
 
 def _stats(ms):
