@@ -12,7 +12,8 @@ from semsafe_ros.sim.scenes import make_scene
 def test_controller_map_drops_the_floor_and_geometric_has_unit_kappa():
     s = make_scene('room', 0, splat_density=40)
     g = controller_map(s, semantic=True)
-    assert not (g.class_id == s.class_index('floor')).any() and len(g) > 100
+    assert not ((np.abs(g.means[:, 2]) < 1e-3) & (np.abs(g.normals[:, 2]) > 0.9)).any()
+    assert len(g) > 100 and len(g) < len(s.splat)
     assert g.kappa.min() < 1.0
     g1 = controller_map(s, semantic=False)
     np.testing.assert_array_equal(g1.kappa, 1.0)

@@ -20,7 +20,7 @@ def test_scene_is_deterministic_and_labelled(kind):
     labels = {o.label for o in a.objects}
     assert {'wall', 'floor'} <= labels
     assert labels & {'person', 'glass', 'clutter', 'furniture'}
-    assert labels <= set(a.classes)
+    assert {a.class_of(lbl) for lbl in labels} <= set(a.classes)
 
 
 @pytest.mark.parametrize('kind', KINDS)
@@ -81,6 +81,24 @@ def test_class_table_defaults_and_config(tmp_path):
                    '  - unknown\n')
     t2 = class_table(cfg)
     assert list(t2) == ['wall', 'person', 'unknown'] and t2['person'] == 0.2
+
+
+def test_labels_resolve_through_the_labellers_aliases(tmp_path):
+    cfg = tmp_path / 'sem.yaml'
+    cfg.write_text('classes:\n  - {id: 0, name: unknown, kappa: 0.7}\n'
+                   '  - {id: 1, name: wall, kappa: 1.0, aliases: [floor, door]}\n'
+                   '  - {id: 2, name: person, kappa: 0.3, aliases: [people]}\n')
+    from semsafe_ros.sim.scenes import load_class_config
+    classes, aliases = load_class_config(cfg)
+    assert list(classes) == ['unknown', 'wall', 'person'] and aliases['floor'] == 'wall'
+    s = make_scene('room', 0, classes=classes)
+    s.aliases = aliases
+    assert s.class_index('door') == 1 and s.class_index('clutter') == 0
+    assert s.class_index('person') == 2
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('classes:\n  - {id: 1, name: wall}\n')
+    with pytest.raises(ValueError, match='class ids'):
+        load_class_config(bad)
 
 
 def test_unknown_kind_is_a_clear_error():

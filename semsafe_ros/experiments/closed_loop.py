@@ -61,12 +61,16 @@ class LoopResult:
 
 
 def controller_map(scene, semantic: bool = True):
-    """The scene's splat without floor Gaussians; kappa = 1 everywhere when not semantic."""
+    """The scene's splat without the floor surface; kappa = 1 everywhere when not semantic.
+
+    The floor is found geometrically (Gaussians on z = 0 facing up), which also
+    holds for a splat loaded from disk and whatever class the table files it under.
+    """
     g = scene.splat
-    keep = np.ones(len(g), bool)
-    if g.class_id is not None and 'floor' in scene.class_names:
-        keep = g.class_id != scene.class_index('floor')
-    g = g.subset(keep)
+    on_floor = np.abs(g.means[:, 2]) < 1e-3
+    if g.normals is not None:
+        on_floor &= np.abs(g.normals[:, 2]) > 0.9
+    g = g.subset(~on_floor)
     if not semantic:
         g.kappa = np.ones(len(g))
     return g

@@ -73,19 +73,20 @@ class Contact:
 
 
 class MeshCollision:
-    """Distances from points to the scene mesh (minus excluded classes)."""
+    """Distances from points to the scene mesh (minus excluded objects, the floor by default)."""
 
-    def __init__(self, scene: Scene, exclude_classes: Sequence[str] = ('floor',)):
+    def __init__(self, scene: Scene, exclude_labels: Sequence[str] = ('floor',)):
         import open3d as o3d
         self._o3c = o3d.core
         mesh: TriMesh = scene.mesh
         if mesh is None:
             raise ValueError(f'scene {scene.kind!r} has no mesh; use SplatCollision')
-        excl = {scene.class_names.index(c) for c in exclude_classes if c in scene.class_names}
-        keep = ~np.isin(mesh.class_id, list(excl))
+        # By object label, not class: the class table may file the floor under "wall".
+        excl = [k for k, o in enumerate(scene.objects) if o.label in set(exclude_labels)]
+        keep = ~np.isin(mesh.object_id, excl)
         self.mesh = mesh.select(keep)
         self.class_names = scene.class_names
-        self.objects = [o for o in scene.objects if scene.class_index(o.label) not in excl]
+        self.objects = [o for o in scene.objects if o.label not in set(exclude_labels)]
         self._scene = self._raycasting(self.mesh, o3d)
         self._by_class: Dict[int, object] = {}
 

@@ -53,22 +53,25 @@ def semantics_config_path() -> pathlib.Path:
     return _REPO / 'config' / 'semantics.yaml'
 
 
-def class_table(path: Optional[os.PathLike] = None) -> Dict[str, float]:
-    """Ordered ``{class name: kappa}``; class id = position in this order.
+def load_class_config(path: Optional[os.PathLike] = None):
+    """``(classes, aliases)``: ordered ``{class name: kappa}`` (class id = position) and
+    ``{object label: class name}``.
 
-    Reads config/semantics.yaml (owned by the labeller) when it exists. Its
-    accepted shapes: a ``classes`` list of names or of ``{name, kappa}``
-    mappings, optionally with a ``kappa`` mapping name -> value. Classes the
-    file does not give a kappa fall back to :data:`DEFAULT_KAPPA`.
+    Reads config/semantics.yaml (the labeller's class table) when it exists:
+    a ``classes`` list of names or of ``{name, kappa[, id][, aliases]}``
+    mappings (sorted by ``id`` when given; ids must then be 0..K-1), optionally
+    a ``kappa`` mapping, also nested under ``<node>: ros__parameters:``. Without
+    the file: :data:`DEFAULT_CLASSES` / :data:`DEFAULT_KAPPA`, no aliases.
+    Scene object labels that are neither a class nor an alias map to
+    ``unknown``.
     """
     path = pathlib.Path(path) if path is not None else semantics_config_path()
     table = dict(DEFAULT_KAPPA)
     if not path.exists():
-        return {name: table[name] for name in DEFAULT_CLASSES}
+        return {name: table[name] for name in DEFAULT_CLASSES}, {}
     import yaml
     with open(path) as f:
         cfg = yaml.safe_load(f) or {}
-    # ROS params files nest under <node>: ros__parameters: ...; accept that too.
     if 'classes' not in cfg:
         for v in cfg.values():
             if isinstance(v, dict):
@@ -76,21 +79,34 @@ def class_table(path: Optional[os.PathLike] = None) -> Dict[str, float]:
                 if 'classes' in inner:
                     cfg = inner
                     break
-    names: List[str] = []
-    for entry in cfg.get('classes', DEFAULT_CLASSES):
+    entries, aliases = [], {}
+    for k, entry in enumerate(cfg.get('classes', DEFAULT_CLASSES)):
         if isinstance(entry, dict):
             name = str(entry.get('name'))
             if 'kappa' in entry:
                 table[name] = float(entry['kappa'])
+            for al in entry.get('aliases', []) or []:
+                aliases[str(al)] = name
+            entries.append((int(entry.get('id', k)), name))
         else:
-            name = str(entry)
-        names.append(name)
+            entries.append((k, str(entry)))
+    entries.sort()
+    if [i for i, _ in entries] != list(range(len(entries))):
+        raise ValueError(f'{path}: class ids must be 0..{len(entries) - 1}, got '
+                         f'{[i for i, _ in entries]}')
+    names = [n for _, n in entries]
     kappa_cfg = cfg.get('kappa', {})
     if isinstance(kappa_cfg, dict):
         table.update({str(k): float(v) for k, v in kappa_cfg.items()})
     elif isinstance(kappa_cfg, (list, tuple)) and len(kappa_cfg) == len(names):
         table.update({n: float(k) for n, k in zip(names, kappa_cfg)})
-    return {n: table.get(n, table['unknown'] if 'unknown' in table else 1.0) for n in names}
+    classes = {n: table.get(n, table.get('unknown', 1.0)) for n in names}
+    return classes, {a: n for a, n in aliases.items() if a not in classes}
+
+
+def class_table(path: Optional[os.PathLike] = None) -> Dict[str, float]:
+    """Ordered ``{class name: kappa}`` (see :func:`load_class_config`)."""
+    return load_class_config(path)[0]
 
 
 # ---------------------------------------------------------------------------
@@ -212,6 +228,7 @@ class Scene:
     bounds: np.ndarray                         # (2, 3) min / max corner of the world
     splat_density: float = 150.0               # Gaussians per m^2 of surface
     meta: dict = field(default_factory=dict)
+    aliases: Dict[str, str] = field(default_factory=dict)   # object label -> class name
     _mesh: Optional[TriMesh] = field(default=None, repr=False)
     _splat: Optional[GaussianMap] = field(default=None, repr=False)
 
@@ -219,9 +236,19 @@ class Scene:
     def class_names(self) -> List[str]:
         return list(self.classes)
 
-    def class_index(self, name: str) -> int:
-        names = self.class_names
-        return names.index(name) if name in names else names.index('unknown')
+    def class_of(self, label: str) -> str:
+        """The class an object label belongs to (itself, its alias, else unknown)."""
+        if label in self.classes:
+            return label
+        if label in self.aliases:
+            return self.aliases[label]
+        if 'unknown' not in self.classes:
+            raise ValueError(f'label {label!r} is not a class of {self.class_names} and the '
+                             'table has no unknown class')
+        return 'unknown'
+
+    def class_index(self, label: str) -> int:
+        return self.class_names.index(self.class_of(label))
 
     @property
     def mesh(self) -> Optional[TriMesh]:
@@ -247,7 +274,7 @@ class Scene:
                 'object_counts': counts, 'triangles': 0 if self.mesh is None else len(self.mesh),
                 'gaussians': len(self.splat), 'start': self.start.tolist(),
                 'goal': self.goal.tolist(), 'bounds': self.bounds.tolist(),
-                'classes': self.class_names, 'kappa': self.classes}
+                'classes': self.class_names, 'kappa': self.classes, 'aliases': self.aliases}
 
     # ---- files ---------------------------------------------------------
     def save(self, out_dir: os.PathLike) -> dict:
@@ -287,7 +314,8 @@ class Scene:
                     start=np.array(meta['start'], dtype=np.float64),
                     goal=np.array(meta['goal'], dtype=np.float64),
                     bounds=np.array(meta['bounds'], dtype=np.float64),
-                    splat_density=meta.get('splat_density', 150.0), meta=meta.get('meta', {}))
+                    splat_density=meta.get('splat_density', 150.0), meta=meta.get('meta', {}),
+                    aliases=dict(meta.get('aliases', {})))
         if (d / 'mesh.npz').exists():
             z = np.load(d / 'mesh.npz')
             scene._mesh = TriMesh(z['vertices'], z['triangles'], z['class_id'], z['object_id'],
@@ -592,16 +620,22 @@ _GENERATORS = {'room': _room, 'corridor': _corridor, 'office': _office}
 
 def make_scene(kind: str = 'room', seed: int = 0, splat_density: float = 150.0,
                classes: Optional[Dict[str, float]] = None) -> Scene:
-    """A procedural indoor scene of the given kind, deterministic in ``seed``."""
+    """A procedural indoor scene of the given kind, deterministic in ``seed``.
+
+    Object labels (wall, floor, door, furniture, person, glass, stairs, clutter)
+    resolve to the class table's classes through its aliases (default: the
+    labeller's config/semantics.yaml), e.g. floor and door to wall there.
+    """
     if kind not in _GENERATORS:
         raise ValueError(f'unknown scene kind {kind!r}; choose one of {", ".join(KINDS)}')
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), KINDS.index(kind)]))
     g = _GENERATORS[kind](rng)
-    classes = dict(classes) if classes is not None else class_table()
-    for o in g['objects']:
-        if o.label not in classes:
-            raise ValueError(f'scene uses class {o.label!r} missing from the class table '
-                             f'{list(classes)}')
-    return Scene(kind=kind, seed=int(seed), objects=g['objects'], classes=classes,
-                 start=g['start'], goal=g['goal'], bounds=g['bounds'],
-                 splat_density=splat_density)
+    aliases = {}
+    if classes is None:
+        classes, aliases = load_class_config()
+    scene = Scene(kind=kind, seed=int(seed), objects=g['objects'], classes=dict(classes),
+                  start=g['start'], goal=g['goal'], bounds=g['bounds'],
+                  splat_density=splat_density, aliases=aliases)
+    for o in scene.objects:
+        scene.class_of(o.label)   # every label resolves (or the table lacks unknown)
+    return scene
