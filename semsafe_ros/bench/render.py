@@ -31,6 +31,7 @@ def add_parser(sub):
     p.add_argument('--prior-factors', default='0.1,1,10',
                    help='prior strengths for the block-error study (default 0.1,1,10)')
     p.add_argument('--no-error', action='store_true', help='skip the block-approximation study')
+    p.add_argument('--no-timings', action='store_true', help='only the block-approximation study')
     p.add_argument('--device', default=None, help='torch device (default cuda if present)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
@@ -184,7 +185,7 @@ def run(args):
     info = dict(machine(), torch=torch.__version__, threads=torch.get_num_threads(), device=str(device))
     if not args.json:
         print(f'machine: {info}', flush=True)
-    result = {'machine': info, 'timings': bench_timings(args, device)}
+    result = {'machine': info, 'timings': [] if args.no_timings else bench_timings(args, device)}
     if not args.no_error:
         result['block_error'] = bench_block_error(args)
     if args.json:
