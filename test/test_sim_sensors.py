@@ -136,3 +136,20 @@ def test_room_scene_start_is_collision_free():
         mc = MeshCollision(s)
         c = mc.check(RobotBody.ball(0.25, 0.3), pose_matrix(*s.start[:3], s.start[3]))
         assert not c.collided and c.clearance > 0.2
+
+
+def test_splat_camera_agrees_with_the_raycast_mesh():
+    """The ground-truth splat, rendered with the project's renderer, looks like its mesh."""
+    from semsafe_ros.sim.scenes import sample_splat
+    from semsafe_ros.sim.sensors import SplatCamera
+    s = _wall_scene()
+    s._splat = sample_splat(s.mesh, s.classes, density=400.0, seed=0)
+    intr = CameraIntrinsics(40, 30, 33.0, 33.0, 19.5, 14.5)
+    T = pose_matrix(0, 0, 0, 0) @ CameraMount((0.0, 0.0, 1.0)).T_base_camera()
+    ray = RaycastCamera(s.mesh, intr).render(T)
+    spl = SplatCamera(s.splat, intr).render(T)
+    wall = (ray.class_id == s.class_index('wall')) & (spl.class_id == s.class_index('wall'))
+    assert wall.sum() > 0.25 * wall.size
+    assert np.median(np.abs(spl.depth[wall] - ray.depth[wall])) < 0.02
+    agree = np.mean(spl.class_id[ray.class_id != NO_CLASS] == ray.class_id[ray.class_id != NO_CLASS])
+    assert agree > 0.8

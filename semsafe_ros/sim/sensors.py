@@ -193,3 +193,56 @@ def backproject(frame: Frame, use_exact: bool = False) -> np.ndarray:
     valid = np.isfinite(z) & (z > 0)
     d = K.ray_directions()[valid] * z[valid, None]
     return d @ frame.T_world_camera[:3, :3].T + frame.T_world_camera[:3, 3]
+
+
+class SplatCamera:
+    """RGB, depth and class-id images of a ground-truth splat, with the project's renderer
+    (:func:`semsafe_ros.render.splat.render_map`, alpha compositing; torch, CUDA when present).
+
+    Depth is the renderer's expected depth (0 where nothing is rendered); the
+    class image holds the class of the Gaussian with the largest compositing
+    weight at each pixel (NO_CLASS where none). Same :class:`Frame` and noise
+    model as :class:`RaycastCamera`.
+    """
+
+    def __init__(self, gmap, intrinsics: CameraIntrinsics = None, noise: DepthNoise = None,
+                 seed: int = 0):
+        from semsafe_ros.render.camera import PinholeCamera
+        if len(gmap) == 0:
+            raise ValueError('SplatCamera needs a non-empty Gaussian map')
+        self.gmap = gmap
+        self.intrinsics = intrinsics or CameraIntrinsics()
+        K = self.intrinsics
+        self._cam = PinholeCamera(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+        self.noise = noise or DepthNoise()
+        self.seed = int(seed)
+        cid = gmap.class_id if gmap.class_id is not None else np.full(len(gmap), NO_CLASS)
+        self._class = np.where(cid < 0, NO_CLASS, np.clip(cid, 0, 254)).astype(np.uint8)
+
+    def render(self, T_world_camera: np.ndarray, frame_index: int = 0) -> Frame:
+        from semsafe_ros.render.splat import render_map
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError('camera pose must be a finite 4x4 matrix')
+        K = self.intrinsics
+        r = render_map(self.gmap, self._cam, T, return_pairs=True)
+        rgb = r.color.detach().cpu().numpy()
+        depth = r.depth.detach().double().cpu().numpy()
+        cls = np.full(K.width * K.height, NO_CLASS, np.uint8)
+        p = r.pairs
+        if p is not None and len(p.weight):
+            g, px, w = (p.gaussian.cpu().numpy(), p.pixel.cpu().numpy(),
+                        p.weight.double().cpu().numpy())
+            order = np.argsort(w)              # the last write per pixel is its heaviest pair
+            cls[px[order]] = self._class[g[order]]
+        exact = np.where(depth > 0, depth, np.inf)
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(frame_index), 11]))
+        noisy = self.noise.apply(exact, np.ones_like(exact), rng)
+        return Frame(rgb=(np.clip(rgb, 0, 1) * 255).round().astype(np.uint8),
+                     depth=noisy.astype(np.float32), class_id=cls.reshape(K.height, K.width),
+                     depth_exact=exact.astype(np.float32), T_world_camera=T, intrinsics=K)
+
+    def render_from_base(self, T_world_base: np.ndarray, mount: CameraMount = None,
+                         frame_index: int = 0) -> Frame:
+        mount = mount or CameraMount()
+        return self.render(np.asarray(T_world_base) @ mount.T_base_camera(), frame_index)
