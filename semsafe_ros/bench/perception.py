@@ -1,0 +1,130 @@
+"""`semsafe bench perception`: time of one evaluation of I and its pose gradient.
+
+For each scene, each target masked-set size (--masked) and each render
+resolution (--resolutions), the mask radius is set (bisection on r_min, no
+barrier term) so that the trajectory mask of the robot's default path (2 units
+straight ahead) holds about that many Gaussians; then the median wall time of
+``PerceptionUtility.evaluate`` over --repeats runs (after one warm-up), for:
+
+- ``value``: mask + I only (one render of the view set);
+- ``fd``: I and the smoothed central-difference gradient (the default; 9 renders);
+- ``autograd``: I and the pointwise gradient by autograd (1 render + backward).
+
+Scenes: ``plant`` (the real splat, 113,648 Gaussians, robot 1.2 units from it,
+looking at it) and ``room`` (synthetic ICL-like room of --room-size surface
+Gaussians, robot inside looking along the room). Every row also reports how
+many Gaussians the view set rendered (masked ones in view plus those sharing
+their pixels) and the machine.
+"""
+import argparse
+
+
+def add_parser(sub):
+    p = sub.add_parser('perception', help='benchmark the information utility I and its pose gradient',
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--map', default=None, help='splat for the plant scene (default: shared plant.ply)')
+    p.add_argument('--scenes', default='plant,room', help='comma-separated: plant, room')
+    p.add_argument('--room-size', type=int, default=300_000,
+                   help='Gaussians in the synthetic room (default 300000)')
+    p.add_argument('--masked', default='5000,20000,50000',
+                   help='target masked-set sizes (default 5000,20000,50000)')
+    p.add_argument('--resolutions', default='80x60,160x120', help='WxH list (default 80x60,160x120)')
+    p.add_argument('--modes', default='value,fd,autograd', help='value, fd, autograd')
+    p.add_argument('--repeats', type=int, default=3, help='timed runs per row (default 3)')
+    p.add_argument('--threads', type=int, default=None, help='torch threads (default torch\'s)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.set_defaults(func=run)
+    return p
+
+
+def _scenes(args):
+    import numpy as np
+    from semsafe_ros.bench.barrier import default_splat
+    from semsafe_ros.map import read_ply
+    from semsafe_ros.render.synthetic import room_map
+    out = []
+    names = [s.strip() for s in args.scenes.split(',') if s.strip()]
+    for name in names:
+        if name == 'plant':
+            g = read_ply(args.map or default_splat())
+            c = 0.5 * np.add(*g.bounds())
+            out.append(('plant', g, np.array([c[0] - 1.2, c[1], c[2], 0.0])))
+        elif name == 'room':
+            g = room_map(args.room_size)
+            out.append((f'room{args.room_size // 1000}k', g, np.array([0.5, 2.0, 1.2, 0.0])))
+        else:
+            raise ValueError(f'unknown scene {name!r} (plant, room)')
+    return out
+
+
+def _radius_for(gmap, pose, target, path_length=2.0):
+    """r_min (beta_1 = 0) whose mask of the default path holds about ``target`` Gaussians."""
+    import numpy as np
+    from semsafe_ros.perception import MaskParams, TrajectoryMask, straight_path
+    obst = gmap.means[gmap.opacity_mask(0.1)]
+    lo, hi = 1e-3, float(np.linalg.norm(np.subtract(*gmap.bounds()))) + path_length
+    tm = TrajectoryMask(obst, MaskParams(r_min=hi, beta_1=0.0, spacing=0.0))
+    for _ in range(40):
+        r = 0.5 * (lo + hi)
+        tm.params = MaskParams(r_min=r, beta_1=0.0, spacing=min(0.5 * r, 0.15))
+        n = len(tm(straight_path(pose[:3], pose[3], path_length, tm.params.spacing)))
+        if abs(n - target) <= 0.01 * target:
+            break
+        lo, hi = (r, hi) if n < target else (lo, r)
+    return r, n
+
+
+def run(args):
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from semsafe_ros.bench.common import machine
+    from semsafe_ros.perception import MaskParams, PerceptionParams, PerceptionUtility
+    from semsafe_ros.render.splat import default_device
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = dict(machine(), torch=torch.__version__, threads=torch.get_num_threads(),
+                device=str(default_device()))
+    if not args.json:
+        print(f'machine: {info}', flush=True)
+    modes = [m.strip() for m in args.modes.split(',') if m.strip()]
+    for m in modes:
+        if m not in ('value', 'fd', 'autograd'):
+            raise ValueError(f'unknown mode {m!r} (value, fd, autograd)')
+    targets = [int(v) for v in args.masked.split(',')]
+    rows = []
+    for name, gmap, pose in _scenes(args):
+        for target in targets:
+            r, n = _radius_for(gmap, pose, target)
+            mask = MaskParams(r_min=r, beta_1=0.0, spacing=min(0.5 * r, 0.15))
+            for res in args.resolutions.split(','):
+                w, h = (int(v) for v in res.lower().split('x'))
+                row = {'scene': name, 'gaussians': len(gmap), 'target_masked': target,
+                       'r_min': r, 'resolution': f'{w}x{h}'}
+                for mode in modes:
+                    params = PerceptionParams(mask=mask, resolution=(w, h),
+                                              gradient='autograd' if mode == 'autograd' else 'fd')
+                    util = PerceptionUtility(gmap, params=params)
+                    grad = mode != 'value'
+                    v = util.evaluate(pose, gradient=grad)  # warm-up
+                    times = []
+                    for _ in range(max(1, args.repeats)):
+                        t0 = time.perf_counter()
+                        v = util.evaluate(pose, gradient=grad)
+                        times.append(time.perf_counter() - t0)
+                    row.update({'masked': v.masked, 'visible': v.visible, 'rendered': v.rendered,
+                                'info': v.info, f'{mode}_ms': 1e3 * float(np.median(times))})
+                    if grad:
+                        row[f'{mode}_grad'] = [float(g) for g in v.grad_pose]
+                rows.append(row)
+                if not args.json:
+                    ts = '  '.join(f"{m} {row[m + '_ms']:9.1f} ms" for m in modes)
+                    print(f"{name:>10} masked {row['masked']:>6} (visible {row['visible']:>6}, "
+                          f"rendered {row['rendered']:>6}) {row['resolution']:>8} | {ts}",
+                          flush=True)
+    if args.json:
+        print(json.dumps({'machine': info, 'rows': rows}))
+    return 0
