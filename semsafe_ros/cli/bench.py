@@ -12,6 +12,7 @@ BENCHMARKS = {
     'map': 'semsafe_ros.bench.map_io',
     'qp': 'semsafe_ros.bench.qp',
     'render': 'semsafe_ros.bench.render',
+    'perception': 'semsafe_ros.bench.perception',
 }
 
 
