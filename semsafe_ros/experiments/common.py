@@ -65,6 +65,9 @@ class Output:
         wall = time.perf_counter() - self.t0
         meta = {'experiment': self.name, 'settings': settings, 'machine': machine(),
                 'wall_s': wall, 'figures': self.figures}
+        sets = [a for a in settings.get('cli', '').split() if '=' in a and not a.startswith('-')]
+        if sets:   # a variant of the standard run: say which in its heading
+            title = f'{title} [{", ".join(sets)}]'
         md = [f'## {title}', '',
               f'Command: `semsafe experiment {self.name} ' + settings.get('cli', '') + '`  ',
               f'Settings: ' + ', '.join(f'{k}={v}' for k, v in settings.items() if k != 'cli')

@@ -279,7 +279,8 @@ def _figures(out: Output, s: Settings, scenes, trials, results):
         keep = np.flatnonzero(gmap.opacity >= s.opacity_min)
         pick = rng.choice(keep, min(len(keep), 15000), replace=False)
         ax.scatter(gmap.means[pick, 0], gmap.means[pick, 2], s=0.2, c=gmap.rgb[pick], alpha=0.5)
-        for name, col in [(f'ours c={max(s.cs):.2f}', 'tab:blue'), ('per-Gaussian', 'tab:red')]:
+        shown = ([(f'ours c={max(s.cs):.2f}', 'tab:blue')] if s.cs else []) + [('per-Gaussian', 'tab:red')]
+        for name, col in shown:
             for t in trials:
                 if t.size == size and t.method == name and t.k < 25:
                     ax.plot(t.path[:, 0], t.path[:, 2], color=col, lw=0.7, alpha=0.8,
