@@ -30,6 +30,11 @@ def write_results(results_root, docs_path) -> str:
         else:   # a run stopped before it finished: its partial table, marked as such
             text = (f'## {d.name} (incomplete run)\n\n'
                     + (d / 'partial.md').read_text())
+        sets = [a for a in meta.get('settings', {}).get('cli', '').split()
+                if '=' in a and not a.startswith('-')]
+        first, _, body = text.partition('\n')
+        if sets and '[' not in first:   # a variant run: name it in its heading
+            text = f'{first} [{", ".join(sets)}]\n{body}'
         for fig in meta.get('figures', []):
             dst = fig_dir / d.name
             dst.mkdir(parents=True, exist_ok=True)
