@@ -155,3 +155,51 @@ def test_node_killed_and_restarted(plant_map):
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     assert codes['cbf_controller'] == 0 and codes['barrier_node'] == 0
+
+
+def _children_alive(pids):
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    return alive
+
+
+def _start_bringup(tmp_path):
+    p = subprocess.Popen(['bash', str(REPO / 'scripts' / 'bringup.sh'), '--run-dir',
+                          str(tmp_path / 'run')], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    pids, lines = {}, []
+    while len(pids) < 5:
+        line = p.stdout.readline()
+        assert line, 'bringup ended early: ' + ''.join(lines)
+        lines.append(line)
+        if line.startswith('started '):
+            name, pid = line.split()[1], int(line.split('pid ')[1].split(',')[0])
+            pids[name] = pid
+    return p, pids
+
+
+def test_bringup_stops_every_child_on_ctrl_c(tmp_path):
+    p, pids = _start_bringup(tmp_path)
+    time.sleep(4)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 130
+    assert not _children_alive(pids.values()), out
+    for name in pids:
+        assert f'stopped {name} (exit 0)' in out
+        assert (tmp_path / 'run' / 'logs' / f'{name}.log').exists()
+
+
+def test_bringup_stops_the_graph_when_a_node_dies(tmp_path):
+    p, pids = _start_bringup(tmp_path)
+    time.sleep(4)
+    os.kill(pids['barrier_node'], signal.SIGKILL)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 1
+    assert 'barrier_node exited' in out
+    assert not _children_alive(pids.values()), out
