@@ -116,3 +116,64 @@ def test_node_trajectory_equals_in_process(tmp_path):
     np.testing.assert_array_equal(traj_node, traj_ref)
     assert np.linalg.norm(traj_ref[-1, :2] - traj_ref[0, :2]) > 0.3   # it did move
     assert len(depth) >= 3
+
+
+def test_free_run_follows_cmd_vel_and_stops_on_stale_commands(tmp_path):
+    rclpy = pytest.importorskip('rclpy')
+    from geometry_msgs.msg import TwistStamped
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Float64
+
+    from semsafe_ros.ros.common import SENSOR_QOS, STATE_QOS
+    from semsafe_ros.ros.convert import odometry_to_state
+
+    exe = _exe('sim_robot')
+    if exe is None:
+        pytest.skip('sim_robot executable not installed (pip install -e .)')
+    params = tmp_path / 'sim.yaml'
+    params.write_text('sim_robot:\n  ros__parameters:\n    scene_kind: corridor\n'
+                      '    dynamics: unicycle\n    lockstep: false\n    real_time_factor: 2.0\n'
+                      '    command_timeout: 0.3\n    width: 32\n    height_px: 24\n'
+                      '    fx: 26.0\n    camera_every: 10\n')
+    proc = subprocess.Popen([exe, '--ros-args', '--params-file', str(params)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init()
+    node = rclpy.create_node('sim_test_freerun')
+    odom, clear = [], []
+    node.create_subscription(Odometry, 'odom', lambda m: odom.append(odometry_to_state(m)),
+                             SENSOR_QOS)
+    node.create_subscription(Float64, 'sim/clearance', lambda m: clear.append(m.data), STATE_QOS)
+    pub = node.create_publisher(TwistStamped, 'cmd_vel', STATE_QOS)
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30 and not odom:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        assert odom, 'no odometry from sim_robot'
+        x_start = odom[-1].x
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 2.0:          # drive forward at 0.4 m/s
+            msg = TwistStamped()
+            msg.twist.linear.x = 0.4
+            pub.publish(msg)
+            rclpy.spin_once(node, timeout_sec=0.05)
+        moved = odom[-1].x - x_start
+        t2 = time.monotonic()
+        while time.monotonic() - t2 < 1.5:          # no more commands: it must stop
+            rclpy.spin_once(node, timeout_sec=0.05)
+        x_a = odom[-1].x
+        t3 = time.monotonic()
+        while time.monotonic() - t3 < 1.0:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        x_b = odom[-1].x
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        proc.send_signal(2)
+        try:
+            proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+    assert moved > 0.3                       # ~0.4 m/s x 2 s x rtf 2, minus start-up
+    assert abs(x_b - x_a) < 1e-9             # stale command: stopped
+    assert clear and min(clear) > 0.0
