@@ -13,7 +13,7 @@ import logging
 import sys
 
 # Order shown in --help. Add a module name here when adding a subcommand.
-SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'sim', 'render', 'info']
+SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'label', 'sim', 'render', 'info']
 
 
 def build_parser() -> argparse.ArgumentParser:

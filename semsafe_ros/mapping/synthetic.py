@@ -32,12 +32,13 @@ class BoxScene:
     room: Box                      # rays hit the inside of this box
     boxes: List[Box] = field(default_factory=list)
 
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """Class id of the box holding each point (room class where none), (N,)."""
+    def contains(self, points: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+        """Class id of the box holding each point (room class where none), (N,); ``tol``
+        grows the boxes (points measured on a face with quantised depth lie just outside)."""
         out = np.full(len(points), self.room.class_id, np.int32)
         for b in self.boxes:
             local = (points - np.asarray(b.center)) @ b.rotation()
-            inside = (np.abs(local) <= 0.5 * np.asarray(b.size) + 1e-6).all(axis=1)
+            inside = (np.abs(local) <= 0.5 * np.asarray(b.size) + tol).all(axis=1)
             out[inside] = b.class_id
         return out
 
