@@ -80,6 +80,8 @@ def test_info_is_larger_facing_poorly_observed_on_path_gaussians():
     ahead = u.evaluate([0, 0, 0, 0.0], ids=ids)
     assert ahead.grad_pose[3] < 0
     assert ahead.h_p == pytest.approx(ahead.info - u.params.info_threshold)
+    h_p, grad = ahead.row()
+    assert h_p == ahead.h_p and grad.shape == (4,)
 
 
 def test_off_path_gaussians_do_not_count():

@@ -102,6 +102,10 @@ class PerceptionValue:
     rendered: int            # Gaussians rendered (visible masked + occluders)
     time_ms: float
 
+    def row(self):
+        """(h_p, grad_pose): what the CBF-QP's perception row takes (``CbfQp.step(perception=)``)."""
+        return self.h_p, self.grad_pose
+
     def as_dict(self) -> dict:
         return {'info': self.info, 'h_p': self.h_p,
                 'grad_pose': [float(g) for g in self.grad_pose], 'masked': self.masked,
