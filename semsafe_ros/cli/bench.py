@@ -11,6 +11,7 @@ BENCHMARKS = {
     'barrier': 'semsafe_ros.bench.barrier',
     'map': 'semsafe_ros.bench.map_io',
     'qp': 'semsafe_ros.bench.qp',
+    'mapping': 'semsafe_ros.bench.mapping',
     'render': 'semsafe_ros.bench.render',
     'perception': 'semsafe_ros.bench.perception',
 }
