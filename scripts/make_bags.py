@@ -128,8 +128,8 @@ def make_sim(out: pathlib.Path, seconds: float, kind: str, seed: int) -> pathlib
     maps the simulated RGB-D, the labeller labels it from the simulated class-id
     images, and the controller's drive commands move the car.
     Recorded: odometry, commands, barrier and QP states, plan, ground-truth
-    clearance and collision flags, diagnostics, the labelled map (published every
-    4 s to keep the bag small) and the markers. No camera images (size).
+    clearance and collision flags, diagnostics, the labelled map and the markers.
+    No camera images (size).
     """
     import os
     import signal
@@ -145,17 +145,25 @@ def make_sim(out: pathlib.Path, seconds: float, kind: str, seed: int) -> pathlib
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     radius = 0.2  # the simulated body (sim_robot's robot_radius default)
+    # Camera 0.3 above the base, pitched down 0.35 rad so the near field is in view.
+    from semsafe_ros.ros.convert import matrix_to_quat
+    from semsafe_ros.sim.sensors import CameraMount
+    pitch = 0.35
+    q = matrix_to_quat(CameraMount((0.1, 0.0, 0.3), pitch).T_base_camera()[:3, :3])
+    extrinsic = '[0.1,0.0,0.3,' + ','.join(f'{v:.9f}' for v in q) + ']'
     overrides = {
-        'gaussian_mapper': ['camera_extrinsic:=[0.1,0.0,0.3,0.5,-0.5,0.5,-0.5]',
-                            'publish_rate_hz:=0.25'],
+        'gaussian_mapper': [f'camera_extrinsic:={extrinsic}', 'publish_rate_hz:=1.0',
+                            'pixel_stride:=1'],
         'barrier_node': [f'robot_radius:={radius}'],
         'astar_planner': [f'robot_radius:={radius}', 'z_min:=-0.15', 'z_max:=1.0'],
         # room scale (metres): a longer lookahead so the car follows the plan forward
+        # no reversing: the camera looks forward, the space behind is unmapped
         'cbf_controller': ['lookahead:=0.8', 'v_des:=0.4', 'odom_timeout:=0.5',
-                           'barrier_timeout:=0.5'],
+                           'barrier_timeout:=0.5', 'v_min:=0.0'],
         'semantic_labeler': ['class_images:=true', 'sync_tolerance:=0.03',
-                             'camera_extrinsic:=[0.1,0.0,0.3,0.5,-0.5,0.5,-0.5]'],
-        'sim_robot': [f'scene_kind:={kind}', f'scene_seed:={seed}', 'real_time_factor:=0.5'],
+                             f'camera_extrinsic:={extrinsic}'],
+        'sim_robot': [f'scene_kind:={kind}', f'scene_seed:={seed}', 'real_time_factor:=0.5',
+                      f'camera_pitch:={pitch}', 'width:=160', 'height_px:=120', 'fx:=131.25'],
     }
     logdir = pathlib.Path(tempfile.mkdtemp(prefix='make-sim-bag-'))
     procs = []
