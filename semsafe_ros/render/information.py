@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .camera import PinholeCamera
-from .splat import (DEFAULT_MAX_PAIRS, Projected, band_pairs, map_tensors, project,
+from .splat import (DEFAULT_MAX_PAIRS, Projected, band_pairs, gather, map_tensors, project,
                     render, row_bands, segment_cumsum, segment_sum)
 
 
@@ -70,7 +70,7 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
     covariance (6 unique entries), gathered once per pair."""
     fx, fy = camera.fx, camera.fy
     S = bp.seg_pix.shape[0]
-    k, seg, first, a, T, w = bp.k, bp.seg, bp.first, bp.alpha, bp.T, bp.w
+    k, seg, starts, a, T, w = bp.k, bp.seg, bp.starts, bp.alpha, bp.T, bp.w
     G = torch.index_select(per_k, 0, k)
     c = G[:, 0:3]
     x, y, z = G[:, 3], G[:, 4], G[:, 5]
@@ -80,8 +80,8 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
 
     # composite sums per pixel and the suffix behind each pair (exclusive of it)
     A = segment_sum(w, seg, S)
-    Apix = A[seg]
-    S1 = Apix - segment_cumsum(w, seg, first)
+    Apix = gather(A, seg)
+    S1 = Apix - segment_cumsum(w, seg, starts)
 
     # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p),
     # Q = (J Sigma_c J^T + b I)^-1 with J the pinhole Jacobian at p
@@ -109,16 +109,16 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
     if noise.use_color:
         # every channel's gradient is (dC_c/d alpha) d alpha / dp: one rank-1 term
         Cw = segment_sum(w[:, None] * c, seg, S)
-        Sc = Cw[seg] - segment_cumsum(w[:, None] * c, seg, first)
+        Sc = gather(Cw, seg) - segment_cumsum(w[:, None] * c, seg, starts)
         out['dC_da'] = T[:, None] * (c - bg) - (Sc - bg * S1[:, None]) * inv1ma[:, None]  # (P, 3)
     if noise.use_depth:
         Uz = segment_sum(w * z, seg, S)
-        Sz = Uz[seg] - segment_cumsum(w * z, seg, first)
+        Sz = gather(Uz, seg) - segment_cumsum(w * z, seg, starts)
         dA_da = T - S1 * inv1ma
         dU_da = T * z - Sz * inv1ma
         ok = Apix >= max(noise.depth_alpha_min, 1e-10)
         Asafe = torch.where(ok, Apix, torch.ones_like(Apix))
-        D = Uz[seg] / Asafe
+        D = gather(Uz, seg) / Asafe
         dD_da = (dU_da - D * dA_da) / Asafe
         gD = dD_da[:, None] * dalpha
         out['gD'] = gD + torch.stack([torch.zeros_like(z), torch.zeros_like(z), w / Asafe], dim=1)
@@ -127,18 +127,33 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
     return out
 
 
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
 def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
-    """Per-pair 3x3 information contributions (P, 3, 3) of one band, in the camera frame."""
+    """Per-pair information contributions of one band, camera frame, as the 6 unique entries
+    (P, 6) of the symmetric 3x3 (order _UPPER)."""
     g = _band_gradients(proj, bp, camera, noise, bg, per_k)
-    da = g['dalpha']
-    H = torch.zeros(da.shape[0], 3, 3, dtype=da.dtype, device=da.device)
+    pairs = []   # H_pair = sum over (a, b) of a b^T, a = weight * b (no square roots: they
+    # have infinite derivatives at 0, and the pose gradient flows through here)
     if noise.use_color:
         sc = (g['dC_da'] * g['dC_da']).sum(1) / noise.color_sigma ** 2
-        H = H + sc[:, None, None] * (da[:, :, None] * da[:, None, :])
+        pairs.append((g['dalpha'] * sc[:, None], g['dalpha']))
     if noise.use_depth:
-        gD = g['gD']
-        H = H + g['depth_weight'][:, None, None] * (gD[:, :, None] * gD[:, None, :])
-    return H
+        pairs.append((g['gD'] * g['depth_weight'][:, None], g['gD']))
+    cols = []
+    for i, j in _UPPER:
+        e = pairs[0][0][:, i] * pairs[0][1][:, j]
+        for a, b in pairs[1:]:
+            e = e + a[:, i] * b[:, j]
+        cols.append(e)
+    return torch.stack(cols, dim=1)
+
+
+def _sym(H6: torch.Tensor) -> torch.Tensor:
+    """(K, 6) unique entries (order _UPPER) -> (K, 3, 3)."""
+    a, b, c, d, e, f = H6.unbind(1)
+    return torch.stack([a, b, c, b, d, e, c, e, f], dim=1).view(-1, 3, 3)
 
 
 def _per_k(proj: Projected) -> torch.Tensor:
@@ -234,15 +249,15 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
                        camera, cam_to_world, near, far, **kw)
         per_k = _per_k(proj)
-        Hk = torch.zeros(proj.ids.shape[0], 3, 3, dtype=dt, device=dev)
-        for r0, r1 in row_bands(proj, max_pairs):
-            bp = band_pairs(proj, r0, r1)
-            if bp is None:
-                continue
-            Hk = Hk.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg, per_k))
-        Hk = proj.R @ Hk @ proj.R.T          # camera frame -> world: d/dmu = (d/dp_cam) R^T
+        H6 = torch.zeros(proj.ids.shape[0], 6, dtype=dt, device=dev)
+        if noise.use_color or noise.use_depth:
+            for r0, r1 in row_bands(proj, max_pairs):
+                bp = band_pairs(proj, r0, r1)
+                if bp is None:
+                    continue
+                H6 = H6.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg, per_k))
+        Hk = proj.R @ _sym(H6) @ proj.R.T    # camera frame -> world: d/dmu = (d/dp_cam) R^T
         H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
-        H = 0.5 * (H + H.transpose(1, 2))
         if ids is not None:
             idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())
             if idx.size and (idx.min() < -n or idx.max() >= n):

@@ -149,10 +149,10 @@ def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, ca
         ids = torch.nonzero(keep).squeeze(1)
         ids = ids[torch.argsort(z[ids], stable=True)]  # front to back
 
-    mu, o, col = means[ids], opacity[ids], colors[ids]
+    mu, o, col = gather(means, ids), gather(opacity, ids), gather(colors, ids)
     pc = (mu - t) @ R                                   # (K, 3) camera frame
-    Rg = quat_to_rotmat(quats[ids])
-    S2 = torch.exp(2.0 * log_scales[ids])
+    Rg = quat_to_rotmat(gather(quats, ids))
+    S2 = torch.exp(2.0 * gather(log_scales, ids))
     cov_w = (Rg * S2[:, None, :]) @ Rg.transpose(1, 2)  # R diag(s^2) R^T
     cov_c = R.T @ cov_w @ R                             # W Sigma W^T, W = R^T
     x, y, z = pc.unbind(1)
@@ -182,7 +182,7 @@ def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, ca
     if not bool(ok.all()):
         sel = torch.nonzero(ok).squeeze(1)
         ids, pc, mean2d, conic, cov_c, o, col, box = (
-            ids[sel], pc[sel], mean2d[sel], conic[sel], cov_c[sel], o[sel], col[sel], box[sel])
+            gather(x, sel) for x in (ids, pc, mean2d, conic, cov_c, o, col, box))
     return Projected(ids, pc, mean2d, conic, cov_c, o, col, box, R, camera)
 
 
@@ -222,7 +222,7 @@ class BandPairs:
     k: torch.Tensor          # (P,) depth rank of the Gaussian (index into Projected)
     pix: torch.Tensor        # (P,) flat pixel index in the full image
     seg: torch.Tensor        # (P,) 0..S-1 segment (= pixel) id within the band
-    first: torch.Tensor      # (P,) bool: first pair of its pixel
+    starts: torch.Tensor     # (S,) index of each pixel's first pair
     seg_pix: torch.Tensor    # (S,) flat pixel index of each segment
     d: torch.Tensor          # (P, 2) pixel minus projected mean
     alpha: torch.Tensor      # (P,) clamped alpha
@@ -231,11 +231,19 @@ class BandPairs:
     w: torch.Tensor          # (P,) T * alpha
 
 
-def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
-    """Inclusive cumulative sum along dim 0 restarting at each segment (float64 accumulation)."""
-    cs = torch.cumsum(x.double(), 0)
-    base = (cs - x.double())[first]  # exclusive prefix at each segment start
-    return (cs - base[seg]).to(x.dtype)
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x[idx] along dim 0; index_select's backward is an index_add (advanced indexing's is a
+    much slower accumulating index_put on CPU)."""
+    return torch.index_select(x, 0, idx)
+
+
+def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+    """Inclusive cumulative sum along dim 0 restarting at each segment (float64 accumulation);
+    ``starts`` are the indices of the segments' first elements."""
+    xd = x.double()
+    cs = torch.cumsum(xd, 0)
+    base = gather(cs - xd, starts)  # exclusive prefix at each segment start
+    return (cs - gather(base, seg)).to(x.dtype)
 
 
 def _alpha(m2c: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
@@ -282,7 +290,8 @@ def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
         first = torch.ones_like(pix, dtype=torch.bool)
         first[1:] = pix[1:] != pix[:-1]
         seg = torch.cumsum(first, 0) - 1
-        seg_pix = pix[first]
+        starts = torch.nonzero(first).squeeze(1)
+        seg_pix = pix[starts]
         k = k[fin]
     if torch.is_grad_enabled() and packed.requires_grad:  # recompute on the kept pairs, in the graph
         dx, dy, raw = _alpha(torch.index_select(packed, 0, k), px[fin], py[fin])
@@ -291,8 +300,8 @@ def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
     unclamped = raw < ALPHA_MAX
     alpha = raw.clamp(max=ALPHA_MAX)
     l = torch.log1p(-alpha)
-    T = torch.exp(segment_cumsum(l, seg, first) - l)
-    return BandPairs(k, pix, seg, first, seg_pix, torch.stack([dx, dy], dim=1), alpha, unclamped,
+    T = torch.exp(segment_cumsum(l, seg, starts) - l)
+    return BandPairs(k, pix, seg, starts, seg_pix, torch.stack([dx, dy], dim=1), alpha, unclamped,
                      T, T * alpha)
 
 
