@@ -4,7 +4,8 @@ For each scene, each target masked-set size (--masked) and each render
 resolution (--resolutions), the mask radius is set (bisection on r_min, no
 barrier term) so that the trajectory mask of the robot's default path (2 units
 straight ahead) holds about that many Gaussians; then the median wall time of
-``PerceptionUtility.evaluate`` over --repeats runs (after one warm-up), for:
+``PerceptionUtility.evaluate`` over --repeats runs (after one warm-up), and its
+process CPU time (all torch threads; less sensitive to a shared machine), for:
 
 - ``value``: mask + I only (one render of the view set);
 - ``fd``: I and the smoothed central-difference gradient (the default; 9 renders);
@@ -110,18 +111,21 @@ def run(args):
                     util = PerceptionUtility(gmap, params=params)
                     grad = mode != 'value'
                     v = util.evaluate(pose, gradient=grad)  # warm-up
-                    times = []
+                    times, cpu = [], []
                     for _ in range(max(1, args.repeats)):
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         v = util.evaluate(pose, gradient=grad)
                         times.append(time.perf_counter() - t0)
+                        cpu.append(time.process_time() - c0)
                     row.update({'masked': v.masked, 'visible': v.visible, 'rendered': v.rendered,
-                                'info': v.info, f'{mode}_ms': 1e3 * float(np.median(times))})
+                                'info': v.info, f'{mode}_ms': 1e3 * float(np.median(times)),
+                                f'{mode}_cpu_ms': 1e3 * float(np.median(cpu))})
                     if grad:
                         row[f'{mode}_grad'] = [float(g) for g in v.grad_pose]
                 rows.append(row)
                 if not args.json:
-                    ts = '  '.join(f"{m} {row[m + '_ms']:9.1f} ms" for m in modes)
+                    ts = '  '.join(f"{m} {row[m + '_ms']:9.1f} ms (cpu {row[m + '_cpu_ms']:9.1f})"
+                                   for m in modes)
                     print(f"{name:>10} masked {row['masked']:>6} (visible {row['visible']:>6}, "
                           f"rendered {row['rendered']:>6}) {row['resolution']:>8} | {ts}",
                           flush=True)
