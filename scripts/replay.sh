@@ -71,7 +71,8 @@ fi
 graph_stop_one "$RECORDER"
 graph_stop_all
 "$SEMSAFE" bag summary "$OUT" --out "$RUN_DIR/summary.json" | tee "$RUN_DIR/summary.txt"
-"$ROOT/.venv/bin/python" - "$RUN_DIR/summary.json" <<'EOF' || exit 1
+PY="$ROOT/.venv/bin/python"; [ -x "$PY" ] || PY=python3
+"$PY" - "$RUN_DIR/summary.json" <<'EOF' || exit 1
 import json, sys
 s = json.load(open(sys.argv[1]))
 bad = []

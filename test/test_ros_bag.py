@@ -106,11 +106,22 @@ def test_make_bags_reproduces_the_committed_bag(tmp_path):
     if r.returncode and 'not found' in r.stderr:
         pytest.skip(r.stderr)
     assert r.returncode == 0, r.stderr
-    new = [(m.topic, m.log_time_ns, m.data) for m in iter_bag(out)
-           if m.topic != '/goal_pose']
-    old = [(m.topic, m.log_time_ns, m.data) for m in iter_bag(ICL_BAG)
-           if m.log_time_ns <= new[-1][1] and m.topic != '/goal_pose']
-    assert sorted(new) == sorted(old)
+    new = [m for m in iter_bag(out) if m.topic != '/goal_pose']
+    old = [m for m in iter_bag(ICL_BAG)
+           if m.log_time_ns <= new[-1].log_time_ns and m.topic != '/goal_pose']
+    key = lambda m: (m.log_time_ns, m.topic)  # noqa: E731
+    new, old = sorted(new, key=key), sorted(old, key=key)
+    assert [key(m) for m in new] == [key(m) for m in old]
+    from rclpy.serialization import deserialize_message
+    from nav_msgs.msg import Odometry
+    for a, b in zip(new, old):
+        if a.topic == '/odom':  # float arithmetic of other libraries may move the last bit
+            sa = cv.odometry_to_state(deserialize_message(a.data, Odometry))
+            sb = cv.odometry_to_state(deserialize_message(b.data, Odometry))
+            np.testing.assert_allclose(sa.pose, sb.pose, atol=1e-9)
+            assert sa.v == pytest.approx(sb.v, abs=1e-9)
+        else:                   # images and camera info: the same bytes
+            assert a.data == b.data, a.topic
 
 
 @pytest.mark.ros

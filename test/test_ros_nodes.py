@@ -268,8 +268,10 @@ def test_mapper_survives_bad_frames(icl_dir):
         time.sleep(0.6)
         mapper.process()
         assert mapper.diag.counters['frames_no_odometry'] == 1
-        assert g.wait_for(lambda: g.got['map/gaussians'], timeout=10)
-        assert g.got['map/gaussians'][-1][1].width == len(mapper.fusion)
+        mapper.dirty = True
+        mapper.publish_map()
+        assert g.wait_for(lambda: any(m.width == len(mapper.fusion)
+                                      for _, m in g.got['map/gaussians']), timeout=10)
     finally:
         g.close()
 

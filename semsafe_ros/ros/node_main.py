@@ -1,6 +1,7 @@
 """Shared entry-point plumbing: init, spin, and a clean shutdown on Ctrl-C or SIGTERM."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -34,13 +35,22 @@ def run_node(node_cls, args=None) -> int:
         rclpy.try_shutdown()
         return 1
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)  # let in-flight callbacks finish first
+        threaded = isinstance(executor, MultiThreadedExecutor)
+        if executor is not None and not threaded:
+            executor.shutdown(timeout_sec=2.0)
         if node is not None:
             if node.context.ok():
                 node.get_logger().info('shutting down')
             else:  # after Ctrl-C the context is gone and /rosout with it
                 print(f'[{node.get_name()}] shutting down', file=sys.stderr)
+            if threaded:
+                # A worker thread may still be inside a callback (e.g. indexing a big map);
+                # tearing the executor or the node down under it crashes the process now and
+                # then (SIGSEGV, seen on SIGINT during a map update). The process is ending:
+                # leave without the teardown, with status 0.
+                sys.stderr.flush()
+                sys.stdout.flush()
+                os._exit(0)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
