@@ -3,8 +3,8 @@
 On data/icl_livingroom1 (640x480, PrimeSense intrinsics, Open3D poses):
 
 1. speed: the default mapper (stride 1, pixel stride 4, 3 cm voxels) over the
-   whole sequence, with H_i from every view and without H_i (frames/s with
-   image reading included, Gaussians, map and process memory);
+   whole sequence, without H_i, with H_i from every view, and from every 5th
+   view (frames/s with image reading included, Gaussians, map and process memory);
 2. accuracy against an Open3D ScalableTSDFVolume (1 cm voxels, 4 cm
    truncation) of the same frames, exact point-to-mesh distance of the means
    and coverage of 200k area-uniform surface samples within 3 cm, with the
@@ -111,10 +111,12 @@ def run(args):
         return sum(getattr(g, n).nbytes for n in g.array_names() if getattr(g, n) is not None) / 2**20
 
     runs = {}
-    for name, info in (('without_info', False), ('with_info', True)):
+    for name, info, every in (('without_info', False, 1), ('with_info', True, 1),
+                              ('with_info_every_5', True, 5)):
         if info and args.skip_info_run:
             continue
-        fusion, st = map_sequence(seq, cam, FusionParams(information=info), args.stride)
+        fusion, st = map_sequence(seq, cam, FusionParams(information=info, info_every=every),
+                                  args.stride)
         runs[name] = (fusion, st)
         out[name] = {'frames': st['frames'], 'fps': st['fps'], 'integrate_fps': st['integrate_fps'],
                      'info_seconds_per_frame': st['info_seconds'] / max(st['frames'], 1),
@@ -171,7 +173,7 @@ def run(args):
         print(json.dumps(out))
         return 0
     print(f"machine: {out['machine']}")
-    for name in ('without_info', 'with_info'):
+    for name in ('without_info', 'with_info', 'with_info_every_5'):
         if name in out:
             r = out[name]
             print(f"{name:>13}: {r['frames']} frames, {r['fps']:.1f} frames/s "
