@@ -35,6 +35,8 @@ def write_results(results_root, docs_path) -> str:
         first, _, body = text.partition('\n')
         if sets and '[' not in first:   # a variant run: name it in its heading
             text = f'{first} [{", ".join(sets)}]\n{body}'
+        if (d / 'notes.md').exists():   # what the person who ran it adds (e.g. why it stopped)
+            text = text.rstrip('\n') + '\n\n' + (d / 'notes.md').read_text()
         for fig in meta.get('figures', []):
             dst = fig_dir / d.name
             dst.mkdir(parents=True, exist_ok=True)

@@ -266,7 +266,9 @@ def _table(s: Settings, trials):
 def _partial(out: Output, s: Settings, trials, done: int, total: int):
     """Write the table so far (a long run that is stopped still leaves its numbers)."""
     table, _ = _table(s, trials)
-    (out.dir / 'partial.md').write_text(f'Partial: {done}/{total} tasks done\n\n' + table)
+    (out.dir / 'partial.md').write_text(
+        f'Partial: {done}/{total} tasks done. Command: `semsafe experiment {NAME} {s.cli}`\n\n'
+        + table)
 
 
 def _figures(out: Output, s: Settings, scenes, trials, results):
