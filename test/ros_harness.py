@@ -72,11 +72,10 @@ class Graph:
     def close(self):
         self._stop = True
         self.thread.join(timeout=5)
+        self.ex.shutdown(timeout_sec=5)  # in-flight callbacks first, then the nodes
         for n in list(self.nodes):
-            self.ex.remove_node(n)
             n.destroy_node()
         self.probe.destroy_node()
-        self.ex.shutdown(timeout_sec=2)
         self.rclpy.try_shutdown(context=self.ctx)
 
 
