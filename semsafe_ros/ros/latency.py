@@ -60,7 +60,8 @@ def machine() -> str:
     return f'{os.cpu_count()} cores, {cpu}, load average {load:.1f} at start'
 
 
-def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float = 3.0):
+def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float = 3.0,
+        controller_rate: float = None):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from geometry_msgs.msg import PoseStamped
@@ -79,7 +80,9 @@ def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float
                                '-p', 'markers_rate_hz:=0.0'], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
              subprocess.Popen([str(exe / 'cbf_controller'), '--ros-args', '--params-file',
-                               params, '-p', f'trigger:={trigger}'], env=env,
+                               params, '-p', f'trigger:={trigger}']
+                              + (['-p', f'rate_hz:={controller_rate}'] if controller_rate else []),
+                              env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     rclpy.init()
     node = rclpy.create_node('latency_probe')
@@ -165,6 +168,7 @@ def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float
     st = np.array(steps[-len(ms):]) if len(ms) else np.array([])
     return {
         'gaussians': int(len(gmap)), 'trigger': trigger, 'odom_rate_hz': rate,
+        'controller_rate_hz': controller_rate or 'config default',
         'samples': int(len(ms)), 'answered_fraction': round(len(ms) / (seconds * rate), 3),
         'latency_ms': {'median': float(np.median(ms)), 'p99': float(np.percentile(ms, 99)),
                        'max': float(ms.max())} if len(ms) else {},
@@ -180,12 +184,14 @@ def main(argv=None) -> int:
     ap.add_argument('--trigger', choices=['barrier', 'timer'], default='barrier')
     ap.add_argument('--seconds', type=float, default=20.0)
     ap.add_argument('--rate', type=float, default=30.0, help='odometry rate [Hz]')
+    ap.add_argument('--controller-rate', type=float, default=None,
+                    help="cbf_controller rate_hz (default: config/semsafe.yaml's)")
     ap.add_argument('--json', action='store_true')
     a = ap.parse_args(argv)
     if not PLANT.exists():
         print(f'latency: {PLANT} not found', file=sys.stderr)
         return 1
-    r = run(a.gaussians, a.trigger, a.seconds, a.rate)
+    r = run(a.gaussians, a.trigger, a.seconds, a.rate, controller_rate=a.controller_rate)
     if a.json:
         print(json.dumps(r))
     else:
