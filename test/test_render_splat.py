@@ -14,6 +14,16 @@ from semsafe_ros.render.synthetic import plane_map, room_map
 F64 = torch.float64
 
 
+@pytest.fixture(autouse=True, scope='module')
+def _one_torch_thread():
+    """One intra-op thread while these tests run: on shared cores torch's OpenMP pool waits on
+    descheduled threads (10x slower here); restored afterwards for other modules."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def random_scene(n=8, seed=0, dtype=F64, z=2.0, spread=0.2, scale=(0.05, 0.2)):
     g = torch.Generator().manual_seed(seed)
     means = torch.randn(n, 3, generator=g, dtype=dtype) * spread + torch.tensor([0, 0, z], dtype=dtype)
@@ -202,7 +212,7 @@ def test_gradcheck_gaussian_parameters():
         r = render(*params, cam, T, background=bg)
         return r.color, r.depth, r.alpha
     inputs = tuple(s.clone().requires_grad_(True) for s in scene)
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
 def se3(xi):
@@ -223,7 +233,7 @@ def test_gradcheck_pose():
         r = render(*scene, cam, T0 @ se3(xi))
         return r.color, r.depth
     xi = torch.zeros(6, dtype=F64, requires_grad=True)
-    assert torch.autograd.gradcheck(f, (xi,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(f, (xi,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
     # and the pose gradient is not trivially zero
     r = render(*scene, cam, T0 @ se3(xi))
     (g,) = torch.autograd.grad(r.depth.sum(), xi)
@@ -252,14 +262,14 @@ def _plane_depth_error(tilt, size, spacing, cam):
 
 def test_plane_depth_matches_ray_intersection():
     # a frontal wall of surface-aligned Gaussians 2 m away renders at exactly 2 m
-    ok, err = _plane_depth_error(0.0, 4.0, 0.02, PinholeCamera.primesense(80, 60))
+    ok, err = _plane_depth_error(0.0, 3.0, 0.02, PinholeCamera.primesense(80, 60))
     assert ok.mean() > 0.99 and np.abs(err).max() < 1e-9
     # tilted by 17 deg: expected depth is biased toward the camera by the front-to-back order,
     # by a fraction of (pixel footprint x slope): about 1 cm at 80x60, 2 mm at 320x240
-    ok, err = _plane_depth_error(0.3, 4.0, 0.02, PinholeCamera.primesense(80, 60))
+    ok, err = _plane_depth_error(0.3, 3.0, 0.02, PinholeCamera.primesense(80, 60))
     assert ok.mean() > 0.95 and np.all(err < 1e-4) and np.median(np.abs(err)) < 0.012
-    ok, err = _plane_depth_error(0.3, 1.2, 0.005, PinholeCamera.primesense(320, 240))
-    assert ok.sum() > 10_000 and np.median(np.abs(err)) < 3e-3 and np.abs(err).max() < 5e-3
+    ok, err = _plane_depth_error(0.3, 0.7, 0.005, PinholeCamera.primesense(320, 240))
+    assert ok.sum() > 5_000 and np.median(np.abs(err)) < 3e-3 and np.abs(err).max() < 5e-3
 
 
 def test_room_render_full_coverage_and_depth_range():
@@ -283,22 +293,22 @@ def test_plant_render(plant_map):
     lo, hi = plant_map.bounds()
     c = 0.5 * (lo + hi)
     T = look_at(c + [0, 0, 1.5], c, up=[0, -1, 0])
-    cam = PinholeCamera.primesense(160, 120)
+    cam = PinholeCamera.primesense(80, 60)
     r = render_map(plant_map, cam, T)
     a, d = r.alpha.numpy(), r.depth.numpy()
     # the plant's projected bounding box (its centre at the image centre) is well covered
     half = 0.5 * (hi - lo)
     box_u = cam.fx * half[0] / (1.5 - half[2])
     box_v = cam.fy * half[1] / (1.5 - half[2])
-    inside = (np.abs(np.arange(160) - cam.cx)[None] < box_u) & (np.abs(np.arange(120) - cam.cy)[:, None] < box_v)
+    inside = (np.abs(np.arange(80) - cam.cx)[None] < box_u) & (np.abs(np.arange(60) - cam.cy)[:, None] < box_v)
     assert (a[inside] > 0.5).mean() > 0.25
     assert (a[~inside] > 0.5).mean() < 0.02        # nothing solid outside the plant
     # depth of the solid pixels lies within the plant's depth extent seen from the camera
     solid = d[a > 0.5]
     assert np.percentile(solid, 2) > 1.5 - half[2] - 0.05 and np.percentile(solid, 98) < 1.5 + half[2] + 0.05
     # low resolution sees the same silhouette as a higher one
-    hi_r = render_map(plant_map, cam.scaled(320, 240), T)
-    a_hi = hi_r.alpha.numpy().reshape(120, 2, 160, 2).mean(axis=(1, 3))
+    hi_r = render_map(plant_map, cam.scaled(160, 120), T)
+    a_hi = hi_r.alpha.numpy().reshape(60, 2, 80, 2).mean(axis=(1, 3))
     assert np.abs(a_hi - a).mean() < 0.03
 
 

@@ -33,6 +33,9 @@ def add_parser(sub):
     p.add_argument('--no-error', action='store_true', help='skip the block-approximation study')
     p.add_argument('--no-timings', action='store_true', help='only the block-approximation study')
     p.add_argument('--device', default=None, help='torch device (default cuda if present)')
+    p.add_argument('--threads', type=int, default=None,
+                   help='torch intra-op threads (default: torch\'s own; 1 is much faster when '
+                        'other processes share the cores)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -182,6 +185,8 @@ def run(args):
     from semsafe_ros.bench.barrier import machine
     from semsafe_ros.render import default_device
     device = torch.device(args.device) if args.device else default_device()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     info = dict(machine(), torch=torch.__version__, threads=torch.get_num_threads(), device=str(device))
     if not args.json:
         print(f'machine: {info}', flush=True)
