@@ -2,15 +2,22 @@
 
 A thin adapter over :class:`semsafe_ros.safety.barrier.SafetyBarrier` and, when
 ``perception.enabled``, :class:`semsafe_ros.perception.utility.PerceptionUtility`.
-The map is decoded and indexed in its own callback group, and the new barrier
-replaces the old one in one assignment, so odometry keeps being answered with
-the previous map while a new one is built. h_p is evaluated on its own timer
+Maps are decoded and indexed on a worker thread (newest map wins; maps that
+arrive during a build are coalesced), and the new barrier replaces the old one
+in one assignment, so odometry keeps being answered with the previous map
+while a new one is built. A map that extends the previous one (same or more
+rows) updates a copy of the old index incrementally (``SafetyBarrier.update``
+with the rows that changed); a shrunk map, one whose fields differ, or every
+``rebuild_every``-th update rebuilds it from scratch (tightening the bounds
+that updates loosen). h_p is evaluated on its own timer
 (rendering is slower than the odometry rate) and attached to every barrier
 state corrected to first order for the motion since it was computed.
 """
 from __future__ import annotations
 
+import copy
 import math
+import threading
 import time
 
 import numpy as np
@@ -53,6 +60,12 @@ class BarrierNode(Node):
                                           0.0, 1.0)
         P['h_cap'] = declare(self, 'h_cap', 100.0, 'h_s reported when no obstacle counts '
                              '(empty or fully transparent map) [m]', 1.0, 1e6)
+        P['rebuild_every'] = declare(self, 'rebuild_every', 20, 'full index rebuild after this '
+                                     'many incremental map updates (1 = always rebuild)', 1,
+                                     100000)
+        P['rebuild_fraction'] = declare(self, 'rebuild_fraction', 0.3, 'rebuild instead of '
+                                        'updating when more than this fraction of the old '
+                                        'rows changed', 0.0, 1.0)
         P['markers_rate_hz'] = declare(self, 'markers_rate_hz', 2.0, 'MarkerArray rate; 0 = '
                                        'off', 0.0, 30.0)
         P['attention_top_k'] = declare(self, 'attention_top_k', 50, 'Gaussians drawn with '
@@ -91,6 +104,14 @@ class BarrierNode(Node):
         self.rate = RateMeter()
         self.lat = LatencyStats()
 
+        # map indexing worker: the newest map message waits in one slot
+        self._map_cv = threading.Condition()
+        self._map_msg = None
+        self._map_stop = False
+        self._updates_since_build = 0
+        self._map_worker = threading.Thread(target=self._map_loop, name='barrier-map',
+                                            daemon=True)
+        self._map_worker.start()
         map_group = MutuallyExclusiveCallbackGroup()
         self.pub_state = self.create_publisher(JointState, 'barrier_state', STATE_QOS)
         self.pub_markers = self.create_publisher(MarkerArray, 'barrier_markers', 2)
@@ -110,18 +131,73 @@ class BarrierNode(Node):
 
     # ------------------------------------------------------------------ inputs
     def on_map(self, msg: PointCloud2):
+        # only hand over: decoding and indexing run on the worker thread
+        with self._map_cv:
+            if self._map_msg is not None:
+                self.diag.count('maps_coalesced')
+            self._map_msg = msg
+            self._map_cv.notify()
+
+    def _map_loop(self):
+        while True:
+            with self._map_cv:
+                while self._map_msg is None and not self._map_stop:
+                    self._map_cv.wait()
+                if self._map_stop:
+                    return
+                msg, self._map_msg = self._map_msg, None
+            try:
+                self.process_map(msg)
+            except Exception as e:  # never let the worker die: keep the previous map
+                self.diag.count('maps_rejected')
+                self.log('error', 'map_worker', f'map processing failed: {e!r}')
+
+    def destroy_node(self):
+        with self._map_cv:
+            self._map_stop = True
+            self._map_cv.notify()
+        return super().destroy_node()
+
+    def process_map(self, msg: PointCloud2):
+        """Decode, (re)index, swap in. Called on the worker thread (tests call it directly)."""
         from ..safety.barrier import SafetyBarrier
         t0 = time.perf_counter()
+        old_map, old_barrier = self.gmap, self.barrier
         try:
             gmap = cv.cloud_to_map(msg)
             if msg.header.frame_id and msg.header.frame_id != self._p['frame_id']:
                 raise ValueError(f'map frame {msg.header.frame_id!r} is not '
                                  f'{self._p["frame_id"]!r}')
-            barrier = SafetyBarrier(gmap, self.params)
+            gmap.validate()
         except ValueError as e:
             self.diag.count('maps_rejected')
             self.log('error', 'map', f'labelled map rejected, keeping the previous one: {e}')
             return
+        barrier, how = None, 'rebuilt'
+        changed = None
+        if (old_barrier is not None and old_map is not None
+                and self._updates_since_build + 1 < self._p['rebuild_every']):
+            changed = changed_rows(old_map, gmap)
+        if changed is not None and len(changed) <= self._p['rebuild_fraction'] * len(old_map):
+            try:
+                barrier = copy.deepcopy(old_barrier)  # the old one keeps answering meanwhile
+                barrier.update(gmap, changed=changed)
+                how = f'updated (+{len(gmap) - len(old_map)} new, {len(changed)} changed)'
+                self._updates_since_build += 1
+            except ValueError as e:
+                self.log('warn', 'map_update', f'incremental update failed ({e}); rebuilding')
+                barrier = None
+        if barrier is None:
+            try:
+                barrier = SafetyBarrier(gmap, self.params)
+            except ValueError as e:
+                self.diag.count('maps_rejected')
+                self.log('error', 'map', f'labelled map rejected, keeping the previous one: {e}')
+                return
+            self._updates_since_build = 0
+            self.diag.count('maps_rebuilt')
+        else:
+            self.diag.count('maps_updated')
         perception = None
         if self._p['perception.enabled'] and len(gmap):
             perception = self._make_perception(gmap, barrier)
@@ -132,7 +208,7 @@ class BarrierNode(Node):
         self.diag.set('map_build_ms', ms)
         self.diag.count('maps_received')
         self.get_logger().info(f'map: {len(gmap)} Gaussians ({barrier.total} obstacles), '
-                               f'indexed in {ms:.0f} ms')
+                               f'{how} in {ms:.0f} ms')
 
     def _make_perception(self, gmap, barrier):
         from ..perception.pose import CameraMount
@@ -283,6 +359,29 @@ class BarrierNode(Node):
                 m.points.append(_point(gmap.means[i]))
         arr.markers.append(m)
         self.pub_markers.publish(arr)
+
+
+# the map fields the barrier reads: a row whose any of these differs has changed
+_BARRIER_FIELDS = ('means', 'quats', 'log_scales', 'opacity_logits', 'kappa', 'info')
+
+
+def changed_rows(old, new):
+    """Indices of the rows of ``old`` that differ in ``new`` (barrier fields only),
+    or None when ``new`` does not extend ``old`` (fewer rows, or a barrier field
+    present in one map and not the other): then the barrier must be rebuilt."""
+    n_old = len(old)
+    if len(new) < n_old:
+        return None
+    diff = np.zeros(n_old, bool)
+    for name in _BARRIER_FIELDS:
+        a, b = getattr(old, name), getattr(new, name)
+        if (a is None) != (b is None):
+            return None
+        if a is None:
+            continue
+        d = a != b[:n_old]
+        diff |= d.reshape(n_old, -1).any(axis=1)
+    return np.nonzero(diff)[0]
 
 
 def _point(p):
