@@ -263,40 +263,42 @@ def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
         sel = torch.nonzero((box[:, 2] < r1) & (box[:, 3] >= r0)).squeeze(1)
         if sel.numel() == 0:
             return None
-        bx0 = box[sel, 0]
-        by0, by1 = box[sel, 2].clamp(min=r0), box[sel, 3].clamp(max=r1 - 1)
-        bw = box[sel, 1] - bx0 + 1
-        cnt = bw * (by1 - by0 + 1)
+        bs = gather(box, sel)
+        by0 = bs[:, 2].clamp(min=r0)
+        bw = bs[:, 1] - bs[:, 0] + 1
+        cnt = bw * (bs[:, 3].clamp(max=r1 - 1) - by0 + 1)
         total = int(cnt.sum())
         rep = torch.repeat_interleave(torch.arange(sel.numel(), device=dev), cnt, output_size=total)
-        off = torch.arange(total, device=dev) - torch.repeat_interleave(
-            torch.cumsum(cnt, 0) - cnt, cnt, output_size=total)
-        bwr = bw[rep]
-        px = bx0[rep] + off % bwr
-        py = by0[rep] + torch.div(off, bwr, rounding_mode='floor')
-        k = sel[rep]
-        del rep, off, bwr
-        dx, dy, raw = _alpha(torch.index_select(packed.detach(), 0, k), px, py)
+        # one gather per pair of everything the pair needs from its box
+        pb = gather(torch.stack([bs[:, 0], by0, bw, sel, torch.cumsum(cnt, 0) - cnt], dim=1), rep)
+        del rep
+        off = torch.arange(total, device=dev) - pb[:, 4]
+        row = torch.div(off, pb[:, 2], rounding_mode='floor')
+        px = pb[:, 0] + off - row * pb[:, 2]
+        py = pb[:, 1] + row
+        k = pb[:, 3]
+        del pb, off, row
+        dx, dy, raw = _alpha(gather(packed.detach(), k), px, py)
         keep = torch.nonzero(raw >= ALPHA_MIN).squeeze(1)
         if keep.numel() == 0:
             return None
-        local = (py[keep] - r0) * W + px[keep]
+        local = gather((py - r0) * W + px, keep)
         if W <= 32767:
             local = local.to(torch.int16 if (r1 - r0) * W <= 32767 else torch.int32)
         # pairs were generated in depth order, so a stable sort by pixel keeps it per pixel
         local, order = torch.sort(local, stable=True)
-        fin = keep[order]
+        fin = gather(keep, order)
         pix = local.long() + r0 * W
         first = torch.ones_like(pix, dtype=torch.bool)
         first[1:] = pix[1:] != pix[:-1]
         seg = torch.cumsum(first, 0) - 1
         starts = torch.nonzero(first).squeeze(1)
-        seg_pix = pix[starts]
-        k = k[fin]
+        seg_pix = gather(pix, starts)
+        k = gather(k, fin)
     if torch.is_grad_enabled() and packed.requires_grad:  # recompute on the kept pairs, in the graph
-        dx, dy, raw = _alpha(torch.index_select(packed, 0, k), px[fin], py[fin])
+        dx, dy, raw = _alpha(gather(packed, k), gather(px, fin), gather(py, fin))
     else:
-        dx, dy, raw = dx[fin], dy[fin], raw[fin]
+        dx, dy, raw = gather(torch.stack([dx, dy, raw], dim=1), fin).unbind(1)
     unclamped = raw < ALPHA_MAX
     alpha = raw.clamp(max=ALPHA_MAX)
     l = torch.log1p(-alpha)
