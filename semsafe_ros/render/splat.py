@@ -169,14 +169,15 @@ def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, ca
     mean2d = torch.stack([fx * x * iz + cx, fy * y * iz + cy], dim=1)
 
     with torch.no_grad():  # pixel box holding every pixel with alpha >= ALPHA_MIN
-        mid = 0.5 * (a + c)
-        lam = mid + torch.sqrt((mid * mid - det).clamp_min(0.0))
+        # alpha >= 1/255 inside the ellipse d^T Sigma^-1 d <= k^2, k^2 = 2 ln(255 o), whose
+        # bounding box has half-widths k sqrt(Sigma_xx), k sqrt(Sigma_yy)
         k = torch.sqrt(2.0 * torch.log((o.clamp(max=ALPHA_MAX) / ALPHA_MIN).clamp_min(1.0)))
-        rad = k * torch.sqrt(lam)
-        x0 = torch.ceil(mean2d[:, 0] - rad).clamp(min=0)
-        x1 = torch.floor(mean2d[:, 0] + rad).clamp(max=W_ - 1)
-        y0 = torch.ceil(mean2d[:, 1] - rad).clamp(min=0)
-        y1 = torch.floor(mean2d[:, 1] + rad).clamp(max=H_ - 1)
+        rx = k * torch.sqrt(a)
+        ry = k * torch.sqrt(c)
+        x0 = torch.ceil(mean2d[:, 0] - rx).clamp(min=0)
+        x1 = torch.floor(mean2d[:, 0] + rx).clamp(max=W_ - 1)
+        y0 = torch.ceil(mean2d[:, 1] - ry).clamp(min=0)
+        y1 = torch.floor(mean2d[:, 1] + ry).clamp(max=H_ - 1)
         box = torch.stack([x0, x1, y0, y1], dim=1).long()
         ok = (box[:, 0] <= box[:, 1]) & (box[:, 2] <= box[:, 3])
     if not bool(ok.all()):
