@@ -99,7 +99,7 @@ class PerceptionValue:
     grad_pose: np.ndarray    # (4,) d h_p / d(x, y, z, yaw) (= dI/dpose); zeros when not computed
     masked: int              # |G_Omega|
     visible: int             # masked Gaussians whose footprint can reach the image
-    rendered: int            # Gaussians rendered (visible masked + occluders)
+    rendered: int            # Gaussians rendered (visible masked + all sharing their pixels)
     time_ms: float
 
     def row(self):
@@ -196,7 +196,9 @@ class PerceptionUtility:
         cam = self.render_camera
         R, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
         cand = self._renderable
-        pc = (self.gmap.means[cand] - t) @ R  # camera frame: R^T (mu - t)
+        # camera frame R^T (mu - t); einsum, not BLAS: a threaded (N,3)@(3,3) is 10x slower
+        # on a shared machine
+        pc = np.einsum('ni,ij->nj', self.gmap.means[cand] - t, R)
         z = pc[:, 2]
         front = np.flatnonzero((z > self.params.near) & (z < self.params.far))
         cand, pc, z = cand[front], pc[front], z[front]
