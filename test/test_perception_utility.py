@@ -183,3 +183,18 @@ def test_bad_input_gives_clear_errors():
         PerceptionParams(gradient='magic')
     with pytest.raises(ValueError):
         PerceptionParams(resolution=(0, 10))
+
+
+def test_row_feeds_the_control_cores_perception_row():
+    # The QP's perception row takes (h_p, grad w.r.t. (x, y, z, yaw)); for a unicycle facing
+    # a wall whose right half is unobserved, the row asks for a negative turn rate.
+    from semsafe_ros.control import RowGains, perception_row
+    from semsafe_ros.control.dynamics import Unicycle
+    gmap = wall()
+    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES, info_threshold=1e9))
+    gmap.info = np.zeros((len(gmap), 3, 3))
+    gmap.info[gmap.means[:, 1] > 0] = 1e5 * np.eye(3)
+    v = u.evaluate([0, 0, 0, 0], ids=u.masked(ALONG_WALL))
+    a, b = perception_row(Unicycle(), np.zeros(3), *v.row(), RowGains())
+    assert v.h_p < 0 and b > 0          # I below I_c: the row demands that I rise
+    assert a[1] == pytest.approx(v.grad_pose[3]) and a[1] < 0   # ... by turning right
