@@ -1,7 +1,8 @@
 """`semsafe bench render`: the splat renderer and the Fisher information model.
 
 Timings (median of --repeats runs, wall and process CPU time, torch threads as set):
-for the real splat ``plant.ply`` (113,648 Gaussians, seen from 1.5 units) and a
+for the real splat ``plant.ply`` (113,648 Gaussians, seen from 1.5 units), a random
+--subset of it (the size of a masked set active perception renders), and a
 synthetic ICL-like room of --room-size surface Gaussians (seen from inside,
 everything in view is surface), at each --resolutions:
 ``render`` (colour, depth, silhouette; no gradient), ``info`` (per-Gaussian 3x3
@@ -25,6 +26,8 @@ def add_parser(sub):
     p.add_argument('--map', default=None, help='splat (default: shared plant.ply)')
     p.add_argument('--room-size', type=int, default=300_000,
                    help='Gaussians in the synthetic room (default 300000; 0 skips it)')
+    p.add_argument('--subset', type=int, default=10_000,
+                   help='also time a random subset of the plant this large (default 10000; 0 skips)')
     p.add_argument('--resolutions', default='80x60,160x120,640x480',
                    help='comma-separated WxH (default 80x60,160x120,640x480)')
     p.add_argument('--repeats', type=int, default=3, help='runs per measurement (default 3)')
@@ -63,7 +66,11 @@ def _scenes(args):
     gmap = read_ply(args.map or default_splat())
     lo, hi = gmap.bounds()
     c = 0.5 * (lo + hi)
-    scenes = [('plant', gmap, look_at(c + [0, 0, 1.5], c, up=[0, -1, 0]))]
+    T_plant = look_at(c + [0, 0, 1.5], c, up=[0, -1, 0])
+    scenes = [('plant', gmap, T_plant)]
+    if 0 < args.subset < len(gmap):  # the size of a masked set active perception renders
+        keep = np.random.default_rng(0).choice(len(gmap), args.subset, replace=False)
+        scenes.append((f'plant{args.subset // 1000}k', gmap.subset(np.sort(keep)), T_plant))
     if args.room_size > 0:
         room = room_map(args.room_size)
         scenes.append((f'room{args.room_size // 1000}k', room,
