@@ -44,6 +44,9 @@ barrier_node:
     tolerance: 0.0001
     prior_position_var: 0.0
     h_cap: 100.0
+    ground_z: -1000.0      # Gaussians below this height are ground (the demo: 0.05)
+    rebuild_every: 20      # full index rebuild after this many incremental updates
+    rebuild_fraction: 0.3  # rebuild when more than this fraction of the rows changed
     markers_rate_hz: 2.0
     attention_top_k: 50
     slice_half_width: 1.5

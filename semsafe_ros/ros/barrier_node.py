@@ -60,6 +60,9 @@ class BarrierNode(Node):
                                           0.0, 1.0)
         P['h_cap'] = declare(self, 'h_cap', 100.0, 'h_s reported when no obstacle counts '
                              '(empty or fully transparent map) [m]', 1.0, 1e6)
+        P['ground_z'] = declare(self, 'ground_z', -1000.0, 'Gaussians whose mean is below '
+                                'this height (map frame) are ground, not obstacles: a car '
+                                'drives on the floor it maps [m]', -1e6, 1e6)
         P['rebuild_every'] = declare(self, 'rebuild_every', 20, 'full index rebuild after this '
                                      'many incremental map updates (1 = always rebuild)', 1,
                                      100000)
@@ -169,6 +172,8 @@ class BarrierNode(Node):
                 raise ValueError(f'map frame {msg.header.frame_id!r} is not '
                                  f'{self._p["frame_id"]!r}')
             gmap.validate()
+            if self._p['ground_z'] > -1000.0:
+                gmap = gmap.subset(np.nonzero(gmap.means[:, 2] >= self._p['ground_z'])[0])
         except ValueError as e:
             self.diag.count('maps_rejected')
             self.log('error', 'map', f'labelled map rejected, keeping the previous one: {e}')
