@@ -332,3 +332,42 @@ def test_map_tensors_roundtrip(plant_map):
     bad.means[3, 0] = np.nan
     with pytest.raises(ValueError, match='non-finite'):
         render_map(bad, PinholeCamera.primesense(40, 30), np.eye(4))
+
+
+def _icl_frame(icl_dir, i):
+    from PIL import Image
+    lines = (icl_dir / 'trajectory.log').read_text().split('\n')
+    T = np.array([[float(v) for v in lines[5 * i + 1 + r].split()] for r in range(4)])
+    depth = np.asarray(Image.open(icl_dir / 'depth' / f'{i:05d}.png'), dtype=np.float64) / 1000.0
+    return T, depth
+
+
+def test_icl_real_depth_round_trip(icl_dir):
+    """Surface Gaussians back-projected from a real ICL depth frame render that depth again from
+    the same pose, and the next frames' real depth from their own poses (intrinsics, pose and
+    optical-frame conventions all agree with the data)."""
+    from semsafe_ros.map.gaussians import GaussianMap
+    full = PinholeCamera.primesense(640, 480)
+    T0, d0 = _icl_frame(icl_dir, 0)
+    s = 4
+    P = full.backproject(d0)[1::s, 1::s].reshape(-1, 3)
+    z = P[:, 2]
+    ok = z > 0.1
+    Pw = P[ok] @ T0[:3, :3].T + T0[:3, 3]
+    r = 0.6 * s * z[ok] / full.fx            # footprint of one sample
+    gm = GaussianMap(means=Pw, quats=np.tile([1.0, 0, 0, 0], (len(Pw), 1)),
+                     log_scales=np.log(np.repeat(r[:, None], 3, 1)),
+                     opacity_logits=np.full(len(Pw), 4.0), f_dc=np.zeros((len(Pw), 3)))
+    cam = full.scaled(160, 120)
+    for i, tol in ((0, 0.015), (10, 0.015)):   # measured: 9 mm, 8 mm (slopes, edges)
+        T, d = _icl_frame(icl_dir, i)
+        rr = render_map(gm, cam, T)
+        a, dr = rr.alpha.numpy(), rr.depth.numpy()
+        # the low-res pixel centre (u, v) is full-res (4u + 1.5, 4v + 1.5): compare with the
+        # mean of the 2x2 real pixels around it
+        dd = d.reshape(120, 4, 160, 4)[:, 1:3, :, 1:3]
+        valid = (dd > 0).all(axis=(1, 3))
+        dm = dd.mean(axis=(1, 3))
+        cov = (a > 0.5) & valid
+        assert cov.sum() > 0.6 * valid.sum()
+        assert np.median(np.abs(dr[cov] - dm[cov])) < tol, i
