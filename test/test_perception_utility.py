@@ -118,10 +118,11 @@ def test_info_falls_as_views_are_added_and_observe_is_the_mappers_accumulation()
         values.append(u.evaluate(pose, ids=ids, gradient=False).info)
     assert all(a > b > 0 for a, b in zip(values, values[1:]))
     # Once observed, another view adds a fraction of what is there (roughly 1/n along the
-    # directions the view constrains), not the reg-dominated value of a fresh map.
+    # directions the view constrains), not the prior-dominated value of a fresh map
+    # (prior: 1 cm position std, PositionUncertainty.reg).
     assert values[3] < 0.8 * values[1]
     fresh = PerceptionUtility(wall(), params=PerceptionParams(resolution=RES))
-    assert fresh.evaluate(pose, ids=ids, gradient=False).info > 100 * values[0]
+    assert fresh.evaluate(pose, ids=ids, gradient=False).info > 3 * values[0]
 
 
 def test_autograd_gradient_matches_finite_differences_on_a_smooth_scene():

@@ -96,11 +96,17 @@ class PositionUncertainty:
 
     Gaussians with accumulated information H_i get ``noise_var * (H_i + reg I)^-1``;
     a map without information (a prior PLY) gets ``prior_var * I`` (0 by default).
+
+    The information the project accumulates (``render.information``) is already
+    whitened by the sensor noise, ``J^T Sigma_noise^-1 J`` in 1/m^2, so noise_var
+    is 1 and ``reg`` is the prior information 1/sigma_prior^2: a Gaussian no view
+    has informed yet has a position std of 1/sqrt(reg) = 1 cm by default. Use
+    noise_var = sigma_n^2 only with an unwhitened H (plain J^T J).
     """
 
-    noise_var: float = 1e-4   # sigma_n^2 [m^2]: per-observation position noise
-    reg: float = 1.0          # lambda: prior information, keeps (H + lambda I) invertible
-    prior_var: float = 0.0    # Sigma_pos of a map loaded without information
+    noise_var: float = 1.0    # sigma_n^2: 1 for whitened information (the project's H_i)
+    reg: float = 1.0e4        # lambda [1/m^2]: prior information, keeps (H + lambda I) invertible
+    prior_var: float = 0.0    # Sigma_pos of a map loaded without information [m^2]
 
     def __post_init__(self):
         if not (self.noise_var >= 0 and self.reg > 0 and self.prior_var >= 0):

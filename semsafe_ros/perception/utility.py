@@ -54,6 +54,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from ..map import PositionUncertainty
 from .mask import MaskParams, TrajectoryMask, as_path, straight_path
 from .pose import CameraMount, as_pose, camera_to_world, camera_to_world_torch
 
@@ -62,7 +63,7 @@ from .pose import CameraMount, as_pose, camera_to_world, camera_to_world_torch
 class PerceptionParams:
     mask: MaskParams = field(default_factory=MaskParams)
     info_threshold: float = 0.2      # I_c, in the normalised units above (docs/perception.md)
-    reg: float = 1.0                 # lambda: H_prior = H_acc + lambda I (= PositionUncertainty.reg)
+    reg: float = PositionUncertainty().reg  # lambda: H_prior = H_acc + lambda I (one prior for map and perception)
     resolution: Tuple[int, int] = (80, 60)       # rendered width x height
     info_resolution: Tuple[int, int] = (80, 60)  # the mapper's H_i render size (FusionParams)
     opacity_min: float = 0.1         # masked set: the obstacles the barrier counts
