@@ -22,6 +22,7 @@ the first camera's optical frame, y down), which makes yaw meaningful.
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import sys
 
@@ -116,104 +117,33 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
     return out
 
 
-SIM_TOPICS = ['/odom', '/drive', '/barrier_state', '/cbf_qp/state', '/plan', '/goal_pose',
-              '/sim/clearance', '/sim/collision', '/diagnostics', '/map/labelled',
-              '/barrier_markers']
-
-
 def make_sim(out: pathlib.Path, seconds: float, kind: str, seed: int) -> pathlib.Path:
-    """Closed loop through ROS: sim_robot (the simulator as the car) + the whole graph.
-
-    The car starts at the scene's start, the goal is the scene's goal; the mapper
-    maps the simulated RGB-D, the labeller labels it from the simulated class-id
-    images, and the controller's drive commands move the car.
-    Recorded: odometry, commands, barrier and QP states, plan, ground-truth
-    clearance and collision flags, diagnostics, the labelled map and the markers.
-    No camera images (size).
-    """
-    import os
-    import signal
-    import subprocess
+    """Closed loop through ROS: the demo (semsafe_ros/ros/demo.py, scripts/demo.sh) with
+    sim_robot in lockstep as the car and the whole graph, recorded until the goal or
+    ``seconds`` of simulated time. Recorded: odometry, commands, barrier and QP states,
+    plan, goal, ground-truth clearance and collision flags, diagnostics, the labelled map,
+    the markers and /clock; no camera images (size)."""
+    import shutil
     import tempfile
-    import time
     sys.path.insert(0, str(REPO))
-    from semsafe_ros.sim.scenes import make_scene
-    scene = make_scene(kind, seed)
-    gx, gy = float(scene.goal[0]), float(scene.goal[1])
-    exe = pathlib.Path(sys.executable).parent
-    params = str(REPO / 'config' / 'semsafe.yaml')
-    env = dict(os.environ, PYTHONUNBUFFERED='1')
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    radius = 0.2  # the simulated body (sim_robot's robot_radius default)
-    # Camera 0.3 above the base, pitched down 0.35 rad so the near field is in view.
-    from semsafe_ros.ros.convert import matrix_to_quat
-    from semsafe_ros.sim.sensors import CameraMount
-    pitch = 0.35
-    q = matrix_to_quat(CameraMount((0.1, 0.0, 0.3), pitch).T_base_camera()[:3, :3])
-    extrinsic = '[0.1,0.0,0.3,' + ','.join(f'{v:.9f}' for v in q) + ']'
-    overrides = {
-        'gaussian_mapper': [f'camera_extrinsic:={extrinsic}', 'publish_rate_hz:=1.0',
-                            'pixel_stride:=1'],
-        'barrier_node': [f'robot_radius:={radius}'],
-        'astar_planner': [f'robot_radius:={radius}', 'z_min:=-0.15', 'z_max:=1.0'],
-        # room scale (metres): a longer lookahead so the car follows the plan forward
-        # no reversing: the camera looks forward, the space behind is unmapped
-        'cbf_controller': ['lookahead:=0.8', 'v_des:=0.4', 'odom_timeout:=0.5',
-                           'barrier_timeout:=0.5', 'v_min:=0.0'],
-        'semantic_labeler': ['class_images:=true', 'sync_tolerance:=0.03',
-                             f'camera_extrinsic:={extrinsic}'],
-        'sim_robot': [f'scene_kind:={kind}', f'scene_seed:={seed}', 'real_time_factor:=0.5',
-                      f'camera_pitch:={pitch}', 'width:=160', 'height_px:=120', 'fx:=131.25'],
-    }
-    logdir = pathlib.Path(tempfile.mkdtemp(prefix='make-sim-bag-'))
-    procs = []
-    try:
-        for name, ov in overrides.items():
-            cmd = [str(exe / name), '--ros-args', '--params-file', params]
-            for o in ov:
-                cmd += ['-p', o]
-            procs.append(subprocess.Popen(cmd, env=env, stdout=open(logdir / f'{name}.log', 'w'),
-                                          stderr=subprocess.STDOUT))
-        time.sleep(4)
-        rec = subprocess.Popen([str(exe / 'semsafe'), 'bag', 'record', '--out', str(out),
-                                '--topics', *SIM_TOPICS], env=env,
-                               stdout=open(logdir / 'recorder.log', 'w'), stderr=subprocess.STDOUT)
-        time.sleep(2)
-        _publish_goal(gx, gy, env)
-        time.sleep(seconds)
-        rec.send_signal(signal.SIGINT)
-        rec.wait(30)
-    finally:
-        for p in procs:
-            p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-    print(f'logs in {logdir}')
+    from semsafe_ros.ros.demo import format_demo, run_demo
+    os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 100))
+    run = pathlib.Path(tempfile.mkdtemp(prefix='make-sim-bag-'))
+    s = run_demo(run, kind, seed, perception='auto', sim_seconds=seconds)
+    print(format_demo(s))
+    if s['collision_steps']:
+        raise RuntimeError(f'the run had {s["collision_steps"]} ground-truth collision steps; '
+                           f'not writing {out} (see {run})')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run / 'run.mcap', out)
+    print(f'run folder (summary, plot, logs): {run}')
     return out
-
-
-def _publish_goal(x: float, y: float, env) -> None:
-    """A latched goal from a short-lived process (transient-local keeps it for late joiners)."""
-    import subprocess
-    code = (
-        'import rclpy, time\n'
-        'from semsafe_ros.ros.convert import make_pose_stamped\n'
-        'from semsafe_ros.ros.common import MAP_QOS\n'
-        'from geometry_msgs.msg import PoseStamped\n'
-        'rclpy.init(); n = rclpy.create_node("goal_setter")\n'
-        'p = n.create_publisher(PoseStamped, "goal_pose", MAP_QOS)\n'
-        f'p.publish(make_pose_stamped({x}, {y}))\n'
-        'time.sleep(3.0)\n')
-    subprocess.Popen([sys.executable, '-c', code], env=env)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('which', choices=['icl', 'sim'], help='which bag to make')
-    ap.add_argument('--seconds', type=float, default=25.0, help='sim: recording length')
+    ap.add_argument('--seconds', type=float, default=40.0, help='sim: simulated time limit')
     ap.add_argument('--scene', default='room', help='sim: scene kind')
     ap.add_argument('--seed', type=int, default=0, help='sim: scene seed')
     ap.add_argument('--out', default=None, help='output .mcap (default bags/<name>.mcap)')
