@@ -1,6 +1,7 @@
 """`semsafe smoke`: start every node executable, check it joins the ROS graph, stop it cleanly."""
 
-NODE_EXECUTABLES = ['gaussian_mapper', 'semantic_labeler', 'barrier_node', 'cbf_controller']
+NODE_EXECUTABLES = ['gaussian_mapper', 'semantic_labeler', 'barrier_node', 'cbf_controller',
+                    'astar_planner', 'sim_robot']
 
 
 def add_parser(sub):
