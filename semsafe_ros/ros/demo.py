@@ -218,8 +218,9 @@ def run_demo(out, kind='room', seed=0, perception='auto', sim_seconds=40.0, time
     log(f'demo: {kind} scene seed {seed}, goal {np.round(scene.goal[:2], 2).tolist()}; {why}')
     exe = pathlib.Path(sys.executable).parent
     params = str(params or REPO / 'config' / 'semsafe.yaml')
+    # the supervisor (in this process) and the children discover each other the same way
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env = dict(os.environ, PYTHONUNBUFFERED='1')
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     ann = out / 'annotations.json'
     ann.write_text(json.dumps(scene.annotations()))
     ov = graph_overrides(kind, seed, p_on, sim_seconds, str(ann))
