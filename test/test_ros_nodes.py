@@ -268,10 +268,16 @@ def test_mapper_survives_bad_frames(icl_dir):
         time.sleep(0.6)
         mapper.process()
         assert mapper.diag.counters['frames_no_odometry'] == 1
-        mapper.dirty = True
-        mapper.publish_map()
-        assert g.wait_for(lambda: any(m.width == len(mapper.fusion)
-                                      for _, m in g.got['map/gaussians']), timeout=10)
+
+        # the node's own callbacks may still fuse a waiting frame after a publish (a busy
+        # machine): publish again until a map of the current size has arrived
+        def published_current():
+            if any(m.width == len(mapper.fusion) for _, m in g.got['map/gaussians']):
+                return True
+            mapper.dirty = True
+            mapper.publish_map()
+            return False
+        assert g.wait_for(published_current, timeout=10, step=0.5)
     finally:
         g.close()
 
