@@ -300,7 +300,8 @@ def test_plant_render(plant_map):
     half = 0.5 * (hi - lo)
     box_u = cam.fx * half[0] / (1.5 - half[2])
     box_v = cam.fy * half[1] / (1.5 - half[2])
-    inside = (np.abs(np.arange(80) - cam.cx)[None] < box_u) & (np.abs(np.arange(60) - cam.cy)[:, None] < box_v)
+    inside = ((np.abs(np.arange(80) - cam.cx)[None] < box_u)
+              & (np.abs(np.arange(60) - cam.cy)[:, None] < box_v))
     assert (a[inside] > 0.5).mean() > 0.25
     assert (a[~inside] > 0.5).mean() < 0.02        # nothing solid outside the plant
     # depth of the solid pixels lies within the plant's depth extent seen from the camera
