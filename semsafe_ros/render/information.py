@@ -71,11 +71,11 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
     fx, fy = camera.fx, camera.fy
     S = bp.seg_pix.shape[0]
     k, seg, starts, a, T, w = bp.k, bp.seg, bp.starts, bp.alpha, bp.T, bp.w
-    G = torch.index_select(per_k, 0, k)
+    # columns by unbind, not slicing: each slice's backward fills a whole (P, 15) buffer
+    G = gather(per_k, k)
     c = G[:, 0:3]
-    x, y, z = G[:, 3], G[:, 4], G[:, 5]
-    s00, s01, s02, s11, s12, s22 = G[:, 6:12].unbind(1)
-    cn = torch.index_select(proj.conic, 0, k)
+    _, _, _, x, y, z, s00, s01, s02, s11, s12, s22 = G.unbind(1)
+    cn0, cn1, cn2 = gather(proj.conic, k).unbind(1)
     inv1ma = 1.0 / (1.0 - a)
 
     # composite sums per pixel and the suffix behind each pair (exclusive of it)
@@ -85,9 +85,9 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
 
     # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p),
     # Q = (J Sigma_c J^T + b I)^-1 with J the pinhole Jacobian at p
-    dx, dy = bp.d[:, 0], bp.d[:, 1]
-    v0 = cn[:, 0] * dx + cn[:, 1] * dy                   # v = Q d
-    v1 = cn[:, 1] * dx + cn[:, 2] * dy
+    dx, dy = bp.d.unbind(1)
+    v0 = cn0 * dx + cn1 * dy                              # v = Q d
+    v1 = cn1 * dx + cn2 * dy
     iz = 1.0 / z
     iz2 = iz * iz
     # J^T v (also d m2d/dp ^T v)

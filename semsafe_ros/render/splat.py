@@ -249,10 +249,11 @@ def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, starts: torch.Tensor) -> 
 
 def _alpha(m2c: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
     """d and raw alpha from gathered (P, 6) rows [mean2d, conic, opacity]."""
-    dx = px.to(m2c.dtype) - m2c[:, 0]
-    dy = py.to(m2c.dtype) - m2c[:, 1]
-    q = m2c[:, 2] * dx * dx + 2.0 * m2c[:, 3] * dx * dy + m2c[:, 4] * dy * dy
-    return dx, dy, m2c[:, 5] * torch.exp(-0.5 * q)
+    mx, my, ca, cb, cc, o = m2c.unbind(1)
+    dx = px.to(m2c.dtype) - mx
+    dy = py.to(m2c.dtype) - my
+    q = ca * dx * dx + 2.0 * cb * dx * dy + cc * dy * dy
+    return dx, dy, o * torch.exp(-0.5 * q)
 
 
 def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
