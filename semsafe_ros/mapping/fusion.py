@@ -75,6 +75,9 @@ class FusionParams:
     info_width: int = 80              # render resolution of the information model
     info_height: int = 60
     info_every: int = 1               # H_i from every k-th integrated view (1 = every view)
+    # torch threads for the information model (0 = leave torch's setting). On the 2-core
+    # machine, busy with other work, 1 thread took 54 ms per view and 2 threads 1.4-2.1 s.
+    torch_threads: int = 1
 
     def __post_init__(self):
         if not self.voxel_size > 0:
@@ -209,9 +212,7 @@ class GaussianFusion:
         self._map = None
         t_info = 0.0
         if p.information and len(self) and (self.frames - 1) % max(int(p.info_every), 1) == 0:
-            t1 = time.perf_counter()
-            self._accumulate_information(camera, T)
-            t_info = time.perf_counter() - t1
+            t_info = self.add_view_information(camera, T)
         return FrameStats(self.frames, len(pts), new, updated, seen, pruned, len(self),
                           time.perf_counter() - t0, t_info)
 
@@ -407,6 +408,28 @@ class GaussianFusion:
         self._remove(drop)
         return int(extra)
 
+    def add_view_information(self, camera, cam_to_world) -> float:
+        """Add the information model's H_i of one view to the map; returns seconds spent.
+
+        :meth:`integrate` calls it (every ``info_every`` views); a node that wants the
+        geometric update at frame rate can turn ``information`` off and call this from its
+        own, slower timer with the latest pose.
+        """
+        t0 = time.perf_counter()
+        try:
+            import torch
+        except ImportError:
+            torch = None
+        n_threads = torch.get_num_threads() if torch is not None else 0
+        if torch is not None and self.params.torch_threads > 0:
+            torch.set_num_threads(int(self.params.torch_threads))
+        try:
+            self._accumulate_information(camera, np.asarray(cam_to_world, dtype=np.float64))
+        finally:
+            if torch is not None and self.params.torch_threads > 0:
+                torch.set_num_threads(n_threads)
+        return time.perf_counter() - t0
+
     def _accumulate_information(self, camera, T):
         try:
             from semsafe_ros.render.information import SensorNoise, position_information
@@ -415,31 +438,38 @@ class GaussianFusion:
                 log.warning('semsafe_ros.render.information is not available: H_i not accumulated')
                 self._info_warned = True
             return
+        if len(self) == 0:
+            return
         p = self.params
         noise = self.noise if self.noise is not None else SensorNoise()
         cam = camera.scaled(p.info_width, p.info_height)
-        gmap = self.map
-        rows = self._in_view(gmap, camera, T)  # cheap frustum cull before the torch model
-        if len(rows) == 0:
+        # Only what can be in view goes to the torch model (a numpy frustum cull), and only
+        # those rows are exported: exporting the whole map every frame costs more than the cull.
+        conf = np.nonzero(self.s['hits'] >= p.min_observations)[0]
+        rows = conf[self._in_view(self.s['mean'][conf], 3.0 * p.voxel_size, camera, T)]
+        view = self._export(rows)  # tangent sigmas are capped at one voxel
+        prow = np.zeros(0, np.int64)
+        if self.prior is not None and len(self.prior):
+            prow = self._in_view(self.prior.means, 3.0 * self.prior.scales.max(axis=1), camera, T)
+            view = self.prior.subset(prow).concatenate(view)
+        if len(view) == 0:
             return
-        H = np.asarray(position_information(gmap.subset(rows), cam, T, noise), dtype=np.float64)
-        npri = 0 if self.prior is None else len(self.prior)
-        pri, fus = rows < npri, rows >= npri
-        if pri.any():
-            self.prior.info[rows[pri]] += H[pri]
-        self.s['info'][self._map_rows[rows[fus] - npri]] += H[fus]
+        H = np.asarray(position_information(view, cam, T, noise), dtype=np.float64)
+        if len(prow):
+            self.prior.info[prow] += H[:len(prow)]
+        self.s['info'][rows] += H[len(prow):]
         self._map = None
 
-    def _in_view(self, gmap: GaussianMap, camera, T) -> np.ndarray:
-        """Rows of ``gmap`` whose 3-sigma extent can reach the image (in front of the camera)."""
+    @staticmethod
+    def _in_view(means: np.ndarray, radius, camera, T) -> np.ndarray:
+        """Indices of means whose ball of ``radius`` can reach the image (in front of the camera)."""
         R, t = T[:3, :3], T[:3, 3]
-        pc = (gmap.means - t) @ R
+        pc = (means - t) @ R
         z = pc[:, 2]
-        r = 3.0 * gmap.scales.max(axis=1)
         with np.errstate(invalid='ignore', divide='ignore'):
             u = camera.fx * pc[:, 0] / z + camera.cx
             v = camera.fy * pc[:, 1] / z + camera.cy
-            ru, rv = camera.fx * r / z, camera.fy * r / z
+            ru, rv = camera.fx * radius / z, camera.fy * radius / z
             ok = (z > 0.05) & (u + ru >= -0.5) & (u - ru <= camera.width - 0.5) \
                 & (v + rv >= -0.5) & (v - rv <= camera.height - 0.5)
         return np.nonzero(ok)[0]
