@@ -184,3 +184,19 @@ def rows_of(f, keys):
     fused_keys = f.s['keys'][f._map_rows]
     order = np.argsort(fused_keys)
     return order[np.searchsorted(fused_keys[order], keys)]
+
+
+def test_prior_gaussians_accumulate_information_too():
+    T = wall_view(2.5)
+    depth, rgb, _ = render_view(ROOM, CAM, T)
+    prior = fuse(ROOM, [T, T]).map
+    prior.info = None                           # a trained splat carries no information
+    f = GaussianFusion(params(information=True))
+    f.load_prior(prior)
+    f.integrate(rgb, depth, CAM, T)
+    g = f.map
+    tr = np.trace(g.info[:len(prior)], axis1=1, axis2=2)
+    assert (tr > 0).mean() > 0.9
+    before = tr.copy()
+    f.add_view_information(CAM, T)               # a node may add views on its own timer
+    assert (np.trace(f.map.info[:len(prior)], axis1=1, axis2=2) >= before).all()
