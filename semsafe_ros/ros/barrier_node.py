@@ -19,6 +19,7 @@ import copy
 import math
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -96,9 +97,9 @@ class BarrierNode(Node):
             uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
         self.mount_T = extrinsic_matrix(P['camera_extrinsic'])
 
-        self.barrier = None     # SafetyBarrier of the current map (swapped whole)
-        self.gmap = None
-        self.perception = None  # PerceptionUtility of the current map
+        # (map, SafetyBarrier, PerceptionUtility) of the current map, swapped in one
+        # assignment: readers take one snapshot, so the three always belong together
+        self.current = _Current(None, None, None)
         self.plan = None        # (K, 3)
         self.last_state = None  # cv.OdomState
         self.h_p = None         # (h_p, grad (4,), pose (4,), monotonic time)
@@ -131,6 +132,11 @@ class BarrierNode(Node):
         self.diag.status(Diagnostics.WARN, 'waiting for the labelled map')
         self.get_logger().info(f'barrier_node up (perception '
                                f'{"on" if P["perception.enabled"] else "off"})')
+
+    # the current map's objects, read through one snapshot (tests read them too)
+    barrier = property(lambda self: self.current.barrier)
+    gmap = property(lambda self: self.current.gmap)
+    perception = property(lambda self: self.current.perception)
 
     # ------------------------------------------------------------------ inputs
     def on_map(self, msg: PointCloud2):
@@ -165,7 +171,7 @@ class BarrierNode(Node):
         """Decode, (re)index, swap in. Called on the worker thread (tests call it directly)."""
         from ..safety.barrier import SafetyBarrier
         t0 = time.perf_counter()
-        old_map, old_barrier = self.gmap, self.barrier
+        old_map, old_barrier, _ = self.current
         try:
             gmap = cv.cloud_to_map(msg)
             if msg.header.frame_id and msg.header.frame_id != self._p['frame_id']:
@@ -206,7 +212,7 @@ class BarrierNode(Node):
         perception = None
         if self._p['perception.enabled'] and len(gmap):
             perception = self._make_perception(gmap, barrier)
-        self.gmap, self.barrier, self.perception = gmap, barrier, perception
+        self.current = _Current(gmap, barrier, perception)
         ms = 1e3 * (time.perf_counter() - t0)
         self.diag.set('map_gaussians', len(gmap))
         self.diag.set('map_obstacles', barrier.total)
@@ -245,7 +251,7 @@ class BarrierNode(Node):
             self.log('warn', 'odom', f'odometry rejected: {e}')
             return
         self.last_state = s
-        barrier = self.barrier
+        barrier = self.current.barrier
         if barrier is None:
             self.log('warn', 'nomap', 'odometry but no labelled map yet: no barrier state sent '
                      '(the controller holds the robot)')
@@ -292,7 +298,7 @@ class BarrierNode(Node):
 
     # ------------------------------------------------------------------ perception
     def update_perception(self):
-        pu, s = self.perception, self.last_state
+        pu, s = self.current.perception, self.last_state
         if pu is None or s is None:
             return
         pose = np.array([s.x, s.y, s.z, s.yaw])
@@ -303,8 +309,9 @@ class BarrierNode(Node):
                 k = int(np.argmin(np.linalg.norm(path[:, :2] - pose[:2], axis=1)))
                 path = path[k:] if len(path) - k >= 2 else None
             val = pu.evaluate(pose, path=path)
-        except (ValueError, RuntimeError) as e:
-            self.log('error', 'perception_eval', f'h_p evaluation failed: {e}')
+        except Exception as e:  # any library failure: no h_p (the row is dropped), no crash
+            self.diag.count('perception_failures')
+            self.log('error', 'perception_eval', f'h_p evaluation failed: {e!r}')
             return
         if not (math.isfinite(val.h_p) and np.all(np.isfinite(val.grad_pose))):
             self.log('error', 'perception_nan', 'h_p not finite; not sent')
@@ -316,7 +323,15 @@ class BarrierNode(Node):
 
     # ------------------------------------------------------------------ markers
     def publish_markers(self):
-        barrier, s, gmap = self.barrier, self.last_state, self.gmap
+        try:
+            self._publish_markers()
+        except Exception as e:  # markers are for the operator: never take the node down
+            self.diag.count('marker_failures')
+            self.log('error', 'markers', f'markers not published: {e!r}')
+
+    def _publish_markers(self):
+        gmap, barrier, pu = self.current
+        s = self.last_state
         if barrier is None or s is None or gmap is None or not len(gmap):
             return
         stamp = self.get_clock().now().to_msg()
@@ -350,7 +365,6 @@ class BarrierNode(Node):
                 m.colors.append(_rgba(1.0, 0.0, 0.0, 0.35))
         arr.markers.append(m)
         # the perception mask G_Omega
-        pu = self.perception
         m = Marker(ns='perception_mask', id=2, type=Marker.POINTS, action=Marker.ADD)
         m.header.frame_id, m.header.stamp = frame, stamp
         m.scale.x = m.scale.y = 0.02
@@ -364,6 +378,12 @@ class BarrierNode(Node):
                 m.points.append(_point(gmap.means[i]))
         arr.markers.append(m)
         self.pub_markers.publish(arr)
+
+
+class _Current(NamedTuple):
+    gmap: object
+    barrier: object
+    perception: object
 
 
 # the map fields the barrier reads: a row whose any of these differs has changed

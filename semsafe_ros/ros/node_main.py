@@ -17,6 +17,7 @@ def run_node(node_cls, args=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = None
     executor = None
+    rc = 0
     try:
         node = node_cls()
         # Nodes that decode big maps beside a fast loop ask for threads (callback groups).
@@ -30,10 +31,18 @@ def run_node(node_cls, args=None) -> int:
     except Exception as e:  # bad parameters or files at start-up: one clear line, exit 1
         from rclpy.exceptions import InvalidParameterValueException
         if not isinstance(e, (ValueError, FileNotFoundError, InvalidParameterValueException)):
-            raise
-        print(f'{getattr(node_cls, "node_name", node_cls.__name__)}: error: {e}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
+            if not isinstance(executor, MultiThreadedExecutor):
+                raise
+            # the threaded exit below skips the interpreter's own report: print it here
+            import traceback
+            traceback.print_exc()
+            rc = 1
+        else:
+            print(f'{getattr(node_cls, "node_name", node_cls.__name__)}: error: {e}',
+                  file=sys.stderr)
+            rc = 1
+            rclpy.try_shutdown()
+            return 1
     finally:
         threaded = isinstance(executor, MultiThreadedExecutor)
         if executor is not None and not threaded:
@@ -47,10 +56,10 @@ def run_node(node_cls, args=None) -> int:
                 # A worker thread may still be inside a callback (e.g. indexing a big map);
                 # tearing the executor or the node down under it crashes the process now and
                 # then (SIGSEGV, seen on SIGINT during a map update). The process is ending:
-                # leave without the teardown, with status 0.
+                # leave without the teardown (status 1 after an uncaught callback error).
                 sys.stderr.flush()
                 sys.stdout.flush()
-                os._exit(0)
+                os._exit(rc)
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
