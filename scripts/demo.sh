@@ -4,7 +4,7 @@
 # with a summary and a trajectory / h_s / h_p plot (semsafe_ros/ros/demo.py).
 #
 #   scripts/demo.sh [--out runs/demo] [--scene room|corridor|office] [--seed 0]
-#                   [--perception auto|on|off] [--sim-seconds 40] [--timeout 150]
+#                   [--perception on|off|auto] [--sim-seconds 40] [--timeout 150]
 #
 # Writes OUT/run.mcap (Foxglove: config/foxglove_layout.json), OUT/summary.json,
 # OUT/summary.txt, OUT/trajectory.png, OUT/logs/<node>.log. Exit 0 when the run had

@@ -117,25 +117,46 @@ def make_icl(out: pathlib.Path, stride: int, scale: int, frames: int) -> pathlib
     return out
 
 
+MAP_EVERY_S = 10.0  # sim bag: one labelled map per this many seconds (and the last one)
+
+
+def thin_maps(src: pathlib.Path, out: pathlib.Path, every_s: float) -> pathlib.Path:
+    """Copy a bag keeping one /map/labelled message per ``every_s`` (plus the last): the
+    maps are most of a run's bytes; everything else is kept as recorded."""
+    from semsafe_ros.ros.bag import bag_info, iter_bag, write_bag
+    info = bag_info(src)
+    maps = [m.log_time_ns for m in iter_bag(src, ['/map/labelled'])]
+    keep, last = set(), -float('inf')
+    for t in maps:
+        if t - last >= every_s * 1e9:
+            keep.add(t)
+            last = t
+    if maps:
+        keep.add(maps[-1])
+    msgs = (m for m in iter_bag(src) if m.topic != '/map/labelled' or m.log_time_ns in keep)
+    if out.exists():
+        out.unlink()
+    return write_bag(out, msgs, latched=[t for t, i in info.topics.items() if i.latched])
+
+
 def make_sim(out: pathlib.Path, seconds: float, kind: str, seed: int) -> pathlib.Path:
     """Closed loop through ROS: the demo (semsafe_ros/ros/demo.py, scripts/demo.sh) with
     sim_robot in lockstep as the car and the whole graph, recorded until the goal or
     ``seconds`` of simulated time. Recorded: odometry, commands, barrier and QP states,
     plan, goal, ground-truth clearance and collision flags, diagnostics, the labelled map,
     the markers and /clock; no camera images (size)."""
-    import shutil
     import tempfile
     sys.path.insert(0, str(REPO))
     from semsafe_ros.ros.demo import format_demo, run_demo
     os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 100))
     run = pathlib.Path(tempfile.mkdtemp(prefix='make-sim-bag-'))
-    s = run_demo(run, kind, seed, perception='auto', sim_seconds=seconds)
+    s = run_demo(run, kind, seed, perception='on', sim_seconds=seconds)
     print(format_demo(s))
     if s['collision_steps']:
         raise RuntimeError(f'the run had {s["collision_steps"]} ground-truth collision steps; '
                            f'not writing {out} (see {run})')
     out.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run / 'run.mcap', out)
+    thin_maps(run / 'run.mcap', out, MAP_EVERY_S)
     print(f'run folder (summary, plot, logs): {run}')
     return out
 

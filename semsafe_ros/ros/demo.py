@@ -1,7 +1,7 @@
 """The closed-loop demo: `sim_robot` (the simulator as the car) + the whole node graph over
 ROS topics, recorded to MCAP, stopped at the goal or a timeout, summarised and plotted.
 
-    scripts/demo.sh [--out runs/demo] [--scene room] [--seed 0] [--perception auto|on|off]
+    scripts/demo.sh [--out runs/demo] [--scene room] [--seed 0] [--perception on|off|auto]
                     [--sim-seconds 40] [--timeout 150]
 
 Order of events (so that a loaded machine cannot race the car into the unknown):
@@ -41,7 +41,7 @@ TOPICS = ['/odom', '/drive', '/barrier_state', '/cbf_qp/state', '/plan', '/goal_
 ROBOT_RADIUS = 0.1   # sim_robot's body half-width (the footprint is a row of balls)
 WHEELBASE = 0.15   # a small car: its footprint fits a 0.34 m ball about the rear axle
 CAMERA_PITCH = 0.35  # down: the near field is in view
-PERCEPTION_MAX_MS = 400.0  # slower than this per h_p evaluation: perception is not usable
+PERCEPTION_MAX_MS = 1000.0  # slower per h_p evaluation: stale before barrier_node's max_age (2 s) half the time
 
 
 def _extrinsic(pitch: float) -> str:
@@ -109,14 +109,16 @@ def perception_check(scene) -> tuple[bool, str]:
         ids = np.nonzero(near)[0]
         ext = [float(v) for v in _extrinsic(CAMERA_PITCH).strip('[]').split(',')]
         pose = [sx, sy, 0.25, float(scene.start[3])]
-        # a small map first: when even that is too slow, the full check is not worth its time
-        for n in (1000, len(ids)):
-            gmap = scene.splat.subset(ids[:n])
-            pu = PerceptionUtility(gmap, mount=CameraMount(matrix=extrinsic_matrix(ext)),
-                                   params=PerceptionParams())
-            ms = pu.evaluate(pose).time_ms
-            if ms > PERCEPTION_MAX_MS:
-                break
+        # the first evaluation pays one-off costs (allocation, torch warm-up): a small map
+        # warms up, the second evaluation on the map near the start is the one timed
+        gmap = scene.splat.subset(ids)
+        pu = PerceptionUtility(scene.splat.subset(ids[:1000]),
+                               mount=CameraMount(matrix=extrinsic_matrix(ext)),
+                               params=PerceptionParams())
+        pu.evaluate(pose)
+        pu = PerceptionUtility(gmap, mount=CameraMount(matrix=extrinsic_matrix(ext)),
+                               params=PerceptionParams())
+        ms = pu.evaluate(pose).time_ms
     except Exception as e:  # a perception failure must not stop the demo
         return False, f'perception off: the check failed ({e!r})'
     if ms > PERCEPTION_MAX_MS:
@@ -144,6 +146,7 @@ class Supervisor:
         self.ex.add_node(self.node)
         self.goal_xy = np.asarray(goal_xy, float)
         self.pos, self.t_sim, self.min_clear = None, 0.0, math.inf
+        self.min_goal_distance = math.inf
         self._to_state = odometry_to_state
         self.node.create_subscription(Odometry, 'odom', self._on_odom, SENSOR_QOS)
         self.node.create_subscription(Float64, 'sim/clearance', self._on_clear, STATE_QOS)
@@ -156,6 +159,7 @@ class Supervisor:
         except ValueError:
             return
         self.pos, self.t_sim = np.array([s.x, s.y]), s.stamp
+        self.min_goal_distance = min(self.min_goal_distance, self.distance_to_goal())
 
     def _on_clear(self, msg):
         self.min_clear = min(self.min_clear, float(msg.data))
@@ -200,7 +204,7 @@ def _stop(procs, timeout=8.0):
             p.wait(5)
 
 
-def run_demo(out, kind='room', seed=0, perception='auto', sim_seconds=40.0, timeout=150.0,
+def run_demo(out, kind='room', seed=0, perception='on', sim_seconds=40.0, timeout=150.0,
              goal_radius=0.3, params=None, log=print) -> dict:
     from semsafe_ros.sim.scenes import make_scene
     t_start = time.monotonic()
@@ -271,6 +275,7 @@ def run_demo(out, kind='room', seed=0, perception='auto', sim_seconds=40.0, time
                 reason = f'{dead[0]} exited'
                 break
         log(f'demo: stopping ({reason}) at sim t = {sup.t_sim:.1f} s')
+        sup.spin(1.5)  # the recorder's best-effort subscriptions catch up before it stops
     finally:
         t_end = time.monotonic()
         rec = procs.pop('recorder', None)
@@ -285,6 +290,11 @@ def run_demo(out, kind='room', seed=0, perception='auto', sim_seconds=40.0, time
             sup.close()
     wall = t_end - (t_clock or t_end)
     summary = summarize_demo(bag, scene, goal_radius)
+    live_goal = sup.min_goal_distance if sup is not None else math.inf
+    # the supervisor sees every odometry; the recording (best effort) may miss the last ones
+    summary['reached_goal'] = summary['reached_goal'] or live_goal <= goal_radius
+    summary['min_distance_to_goal_live_m'] = round(live_goal, 3) if math.isfinite(live_goal) \
+        else None
     summary.update({
         'stop_reason': reason, 'scene': {'kind': kind, 'seed': seed},
         'perception': {'enabled': p_on, 'why': why},
@@ -293,6 +303,10 @@ def run_demo(out, kind='room', seed=0, perception='auto', sim_seconds=40.0, time
         'real_time_factor': round(summary['sim_time_s'] / wall, 3) if wall > 0 else None,
         'command_rate_wall_hz': round(summary['commands'] / wall, 2) if wall > 0 else None,
         'logs': str(logdir)})
+    if p_on and summary['h_p_active_fraction'] < 0.2:
+        summary['perception']['why'] += (f"; h_p was fresh for only "
+                                         f"{100 * summary['h_p_active_fraction']:.0f}% of the "
+                                         f"barrier states (too slow on this machine)")
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=float) + '\n')
     (out / 'summary.txt').write_text(format_demo(summary) + '\n')
     plot_demo(bag, scene, out / 'trajectory.png', summary)
@@ -439,8 +453,10 @@ def main(argv=None) -> int:
     ap.add_argument('--out', default=str(REPO / 'runs' / 'demo'), help='run folder')
     ap.add_argument('--scene', default='room', choices=['room', 'corridor', 'office'])
     ap.add_argument('--seed', type=int, default=0, help='scene seed')
-    ap.add_argument('--perception', default='auto', choices=['auto', 'on', 'off'],
-                    help='auto: on when one h_p evaluation fits the barrier node rate')
+    ap.add_argument('--perception', default='on', choices=['auto', 'on', 'off'],
+                    help='on (default): the perception row in the graph; auto: on only when '
+                         'a standalone h_p evaluation near the start takes < 1 s (pessimistic: '
+                         'it times a cold evaluation); off')
     ap.add_argument('--sim-seconds', type=float, default=40.0, help='simulated time limit')
     ap.add_argument('--timeout', type=float, default=150.0, help='wall-clock limit [s]')
     ap.add_argument('--goal-radius', type=float, default=0.3, help='goal reached within [m]')
