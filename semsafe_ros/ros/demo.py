@@ -411,7 +411,9 @@ def plot_demo(bag, scene, png, summary):
     import matplotlib.pyplot as plt
     S = _series(bag)
     od, br = S['odom'], S['barrier']
-    fig, (ax, ah) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={'width_ratios': [1.2, 1]})
+    fig = plt.figure(figsize=(13, 5.5))
+    gs = fig.add_gridspec(2, 2, width_ratios=[1.2, 1])
+    ax, ah, ap = fig.add_subplot(gs[:, 0]), fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
     g = scene.splat
     band = (g.means[:, 2] > 0.05) & (g.means[:, 2] < 0.8)
     pts = g.means[band]
@@ -431,18 +433,25 @@ def plot_demo(bag, scene, png, summary):
                  f"{summary['collision_steps']} collision steps")
     if len(br):
         ah.plot(br[:, 1], br[:, 2], 'b-', label='h_s (certified lower bound)')
+        ah.set_ylim(min(-0.05, float(br[:, 2].min()) - 0.05), min(2.0, float(br[:, 2].max()) + 0.1))
         if np.isfinite(br[:, 3]).any():
-            ah.plot(br[:, 1], br[:, 3], 'g-', label='h_p')
-        ah.set_ylim(min(-0.1, float(np.nanmin(br[:, 2:4])) - 0.05),
-                    min(3.0, float(np.nanmax(br[:, 2:4])) + 0.1))
+            ap.plot(br[:, 1], br[:, 3], 'g.', ms=2, label='h_p (when fresh)')
+            hp = br[np.isfinite(br[:, 3]), 3]
+            lo, hi = np.percentile(hp, [2, 98])
+            ap.set_ylim(min(lo, -0.1) - 0.1, max(hi, 0.1) + 0.1)
     if not (len(br) and np.isfinite(br[:, 3]).any()):
-        ah.text(0.02, 0.97, f"h_p: not evaluated ({summary['perception']['why']})",
-                transform=ah.transAxes, va='top', fontsize=7, wrap=True)
-    ah.axhline(0.0, color='k', lw=0.8)
-    ah.set_xlabel('sim time [s]')
-    ah.set_ylabel('barrier value')
-    ah.legend(loc='best', fontsize=8)
-    ah.set_title(f"min h_s = {summary['min_h_s'] if summary['min_h_s'] is None else round(summary['min_h_s'], 3)}")
+        ap.text(0.02, 0.9, f"h_p: not evaluated ({summary['perception']['why']})",
+                transform=ap.transAxes, va='top', fontsize=7, wrap=True)
+    for axis, name in ((ah, 'h_s [m]'), (ap, 'h_p')):
+        axis.axhline(0.0, color='k', lw=0.8)
+        axis.set_ylabel(name)
+        axis.legend(loc='upper right', fontsize=8)
+    ap.set_xlabel('sim time [s]')
+    ap.sharex(ah)
+    mh = summary['min_h_s']
+    ah.set_title(f"min h_s = {'n/a' if mh is None else round(mh, 3)} m; "
+                 f"h_p fresh in {100 * summary['h_p_active_fraction']:.0f}% of the states",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
