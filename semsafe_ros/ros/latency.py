@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import pathlib
-import platform
 import signal
 import subprocess
 import sys
@@ -29,6 +28,8 @@ import threading
 import time
 
 import numpy as np
+
+from ..bench.common import machine as common_machine
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 PLANT = REPO.parent / 'shared' / 'data' / 'splats' / 'plant.ply'
@@ -48,17 +49,8 @@ def tiled_plant(n: int):
 
 
 def machine() -> str:
-    cpu = platform.processor() or ''
-    try:
-        for line in open('/proc/cpuinfo'):
-            if line.startswith('model name'):
-                cpu = line.split(':', 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
-    return f'{os.cpu_count()} cores, {cpu}, load average {load:.1f} at start'
-
+    m = common_machine()
+    return f"{m['cores']} cores, {m['cpu']}, load average {m['loadavg_1min']:.1f} at start"
 
 def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float = 3.0,
         controller_rate: float = None):
