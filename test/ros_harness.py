@@ -12,12 +12,12 @@ import numpy as np
 class Graph:
     def __init__(self, namespace: str):
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import SingleThreadedExecutor
         self.rclpy = rclpy
         self.ns = namespace
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
-        self.ex = MultiThreadedExecutor(num_threads=4, context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
         self.probe = rclpy.create_node('probe', namespace=namespace, context=self.ctx)
         self.ex.add_node(self.probe)
         self.nodes = []
