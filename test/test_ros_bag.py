@@ -120,8 +120,10 @@ def test_make_bags_reproduces_the_committed_bag(tmp_path):
             sb = cv.odometry_to_state(deserialize_message(b.data, Odometry))
             np.testing.assert_allclose(sa.pose, sb.pose, atol=1e-9)
             assert sa.v == pytest.approx(sb.v, abs=1e-9)
-        else:                   # images and camera info: the same bytes
-            assert a.data == b.data, a.topic
+        else:  # images and camera info: the same message (CDR padding bytes are undefined)
+            from sensor_msgs.msg import CameraInfo, Image
+            cls = CameraInfo if a.topic.endswith('camera_info') else Image
+            assert deserialize_message(a.data, cls) == deserialize_message(b.data, cls), a.topic
 
 
 @pytest.mark.ros
