@@ -4,24 +4,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import platform
 import time
 from typing import Dict, List, Sequence
 
 import numpy as np
 
-
-def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith('model name'):
-                    cpu = line.split(':', 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {'cores': os.cpu_count(), 'cpu': cpu, 'python': platform.python_version()}
+from ..bench.common import machine  # noqa: F401  (re-exported for the experiments)
 
 
 def markdown_table(header: Sequence[str], rows: List[Sequence]) -> str:
