@@ -16,6 +16,22 @@ import sys
 SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'label', 'sim', 'render', 'info']
 
 
+def strict_json(obj) -> str:
+    """JSON that strict parsers accept: non-finite floats (an empty map's +inf) become null."""
+    import json
+    import math
+
+    def clean(v):
+        if isinstance(v, float):
+            return v if math.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    return json.dumps(clean(obj), allow_nan=False)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='semsafe',

@@ -37,7 +37,6 @@ def parse_point(text: str):
 
 
 def run(args):
-    import json
     import time
     import pathlib
 
@@ -58,7 +57,8 @@ def run(args):
     out = v.to_dict()
     out['time_ms'] = time_ms
     if args.json:
-        print(json.dumps(out))
+        from semsafe_ros.cli import strict_json
+        print(strict_json(out))
     else:
         print(f'h_s        {v.h_s:.8g}   certified [{v.bound_low:.8g}, {v.bound_high:.8g}]')
         print(f'min rho    {v.min_rho:.6g}   beta {v.beta:.4g}')
