@@ -37,3 +37,15 @@ def icl_dir():
     if not ICL_DIR.exists():
         pytest.skip(f'ICL living-room frames not found at {ICL_DIR}')
     return ICL_DIR
+
+
+@pytest.fixture(scope='module')
+def one_torch_thread():
+    """One intra-op torch thread while a module's tests run: on shared cores torch's OpenMP
+    pool waits on descheduled threads (10x slower here); restored afterwards.
+    Use with ``pytestmark = pytest.mark.usefixtures('one_torch_thread')``."""
+    torch = pytest.importorskip('torch')
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

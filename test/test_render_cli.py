@@ -3,7 +3,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from semsafe_ros.cli import main
@@ -11,14 +10,7 @@ from semsafe_ros.map import write_ply
 from semsafe_ros.render.synthetic import plane_map
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_torch_thread():
-    """One intra-op thread while these tests run: on shared cores torch's OpenMP pool waits on
-    descheduled threads (10x slower here); restored afterwards for other modules."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 @pytest.fixture

@@ -11,14 +11,7 @@ from semsafe_ros.render.synthetic import plane_map, room_map
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_torch_thread():
-    """One intra-op thread while these tests run: on shared cores torch's OpenMP pool waits on
-    descheduled threads (10x slower here); restored afterwards for other modules."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def tiny_scene(n=6, seed=0):

@@ -14,14 +14,7 @@ from semsafe_ros.render.synthetic import plane_map, room_map
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope='module')
-def _one_torch_thread():
-    """One intra-op thread while these tests run: on shared cores torch's OpenMP pool waits on
-    descheduled threads (10x slower here); restored afterwards for other modules."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
 
 
 def random_scene(n=8, seed=0, dtype=F64, z=2.0, spread=0.2, scale=(0.05, 0.2)):
