@@ -62,4 +62,9 @@ def run_node(node_cls, args=None) -> int:
                 os._exit(rc)
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    # Leave without interpreter finalisation: with DDS threads still winding down, C-extension
+    # destructors (torch, open3d, rclpy) at exit crashed a node now and then (SIGSEGV after a
+    # clean shutdown, seen in the 6-node smoke run). Everything is flushed and torn down above.
+    sys.stderr.flush()
+    sys.stdout.flush()
+    os._exit(rc)
