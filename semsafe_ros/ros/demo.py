@@ -348,6 +348,9 @@ def _series(bag):
     return {k: np.array(v, float).reshape(len(v), width[k]) for k, v in S.items()}
 
 
+RECORD_SKEW_S = 0.1  # [s] tolerance for cross-topic log order in the recorded bag
+
+
 def summarize_demo(bag, scene, goal_radius) -> dict:
     S = _series(bag)
     od, br, qp, cl, co, cmd = (S[k] for k in ('odom', 'barrier', 'qp', 'clear', 'coll', 'cmd'))
@@ -361,7 +364,10 @@ def summarize_demo(bag, scene, goal_radius) -> dict:
     before = od[od[:, 0] < t_first_b] if len(od) else od
     moved_before = (float(np.linalg.norm(before[:, 2:4] - before[0, 2:4], axis=1).max())
                     if len(before) else 0.0)
-    cmd_before = cmd[cmd[:, 0] < t_first_b] if len(cmd) else cmd
+    # The recorder's log order across topics is not causal: the first live command can be
+    # logged a few ms before the barrier state it answers. Count commands logged clearly
+    # (RECORD_SKEW_S) before the first barrier state.
+    cmd_before = cmd[cmd[:, 0] < t_first_b - RECORD_SKEW_S] if len(cmd) else cmd
     live = qp[:, 3] < 0.5 if len(qp) else np.zeros(0, bool)
     return {
         'bag': str(bag), 'reached_goal': reached, 'goal_time_sim_s': t_goal,
