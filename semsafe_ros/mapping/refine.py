@@ -188,6 +188,7 @@ class RefineStats:
     gaussians: int = 0            # map size
     active: int = 0               # Gaussians in view of the keyframes (the ones optimised)
     iterations: int = 0           # Adam iterations run
+    applied_steps: int = 0        # of which applied (the rest rejected)
     rejected_steps: int = 0       # steps with a non-finite loss or gradient (not applied)
     reverted: int = 0             # Gaussians reverted after becoming non-finite
     loss_before: float = float('nan')   # mean loss over the keyframes, before and after
@@ -353,7 +354,10 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
                 st.rejected_steps += 1
                 continue
             opt.step()
+            st.applied_steps += 1
             st.reverted += bound_step(tensors, start, frozen, params)
+        if st.applied_steps == 0:
+            return done('every step was rejected (non-finite loss or gradient); map unchanged')
         final = tuple(t.detach() for t in tensors)
         st.loss_after, st.terms_after = _evaluate(final, keyframes, params)
         if not (math.isfinite(st.loss_after) and st.loss_after <= st.loss_before):

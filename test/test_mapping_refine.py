@@ -1,0 +1,241 @@
+"""Photometric + depth refinement (mapping/refine.py) on a small real ICL map."""
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip('torch')
+
+from semsafe_ros.mapping import refine as rf  # noqa: E402
+from semsafe_ros.mapping.evaluation import heldout_depth_error  # noqa: E402
+from semsafe_ros.mapping.frames import Frame, RGBDSequence  # noqa: E402
+from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion  # noqa: E402
+from semsafe_ros.mapping.refine import (MapRefiner, RefineParams, bound_step,  # noqa: E402
+                                        make_keyframe, refine_map, write_back)
+from semsafe_ros.render.camera import PinholeCamera  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
+MAPPED = (0, 10, 20, 30)
+HELDOUT = (5, 15, 25)
+W, H = 160, 120
+CPU = torch.device('cpu')
+
+
+@pytest.fixture(scope='module')
+def icl(icl_dir):
+    seq = RGBDSequence(str(icl_dir / 'image/*.jpg'), str(icl_dir / 'depth/*.png'),
+                       str(icl_dir / 'trajectory.log'))
+    cam = PinholeCamera.primesense()
+    fusion = GaussianFusion(FusionParams(information=True, info_every=2))
+    frames = {i: seq.frame(i) for i in MAPPED + HELDOUT}
+    for i in MAPPED:
+        f = frames[i]
+        fusion.integrate(f.rgb, f.depth, cam, f.cam_to_world)
+    kfs = [make_keyframe(frames[i].rgb, frames[i].depth, cam, frames[i].cam_to_world, W, H, i,
+                         CPU) for i in MAPPED]
+    return {'seq': seq, 'cam': cam, 'frames': frames, 'map': fusion.map.copy(), 'kfs': kfs}
+
+
+@pytest.fixture(scope='module')
+def refined(icl):
+    return refine_map(icl['map'], icl['kfs'], RefineParams(iterations=8, width=W, height=H),
+                      CPU)
+
+
+def _heldout(gmap, icl):
+    """Held-out rendered depth at the refinement resolution (frames not mapped)."""
+    def frames():
+        for i in HELDOUT:
+            f = icl['frames'][i]
+            k = make_keyframe(f.rgb, f.depth, icl['cam'], f.cam_to_world, W, H, i, CPU)
+            d = k.depth.numpy().copy()
+            d[~k.valid.numpy()] = np.nan
+            yield Frame(i, None, d, k.cam_to_world)
+    return heldout_depth_error(gmap, frames(), icl['cam'].scaled(W, H), device=CPU)
+
+
+def _loss(gmap, kfs):
+    """Keyframe loss recomputed from the maps themselves (not from the refiner's stats)."""
+    from semsafe_ros.render.splat import map_tensors
+    t = map_tensors(gmap, CPU)
+    ts = (t['means'], t['quats'], t['log_scales'],
+          torch.as_tensor(gmap.opacity_logits, dtype=torch.float32),
+          torch.as_tensor(gmap.f_dc, dtype=torch.float32))
+    return rf._evaluate(ts, kfs, RefineParams())[0]
+
+
+def test_refinement_lowers_the_keyframe_loss(icl, refined):
+    st = refined.stats
+    assert st.accepted, st.reason
+    assert st.active > 1000 and st.applied_steps == 8 and st.rejected_steps == 0
+    before, after = _loss(icl['map'], icl['kfs']), _loss(refined.map, icl['kfs'])
+    assert before == pytest.approx(st.loss_before, rel=1e-4)
+    assert after == pytest.approx(st.loss_after, rel=1e-4)
+    assert after < 0.95 * before
+    assert st.terms_after['depth'] < st.terms_before['depth']
+
+
+def test_refinement_does_not_worsen_heldout_depth(icl, refined):
+    b, a = _heldout(icl['map'], icl), _heldout(refined.map, icl)
+    assert a['median_abs_error_m'] <= b['median_abs_error_m'] + 0.002
+    assert a['coverage'] >= b['coverage'] - 0.01
+
+
+def test_refined_map_stays_valid_and_bounded(icl, refined):
+    g0, g1, p = icl['map'], refined.map, RefineParams()
+    g1.validate()
+    assert len(g1) == len(g0)
+    np.testing.assert_array_equal(g1.info, g0.info)            # H_i untouched
+    np.testing.assert_allclose(np.linalg.norm(g1.quats, axis=1), 1.0, atol=1e-5)
+    assert (np.linalg.norm(g1.means - g0.means, axis=1) <= p.max_mean_step + 1e-6).all()
+    assert (np.abs(g1.log_scales - g0.log_scales) <= p.max_log_scale_step + 1e-5).all()
+    assert (np.abs(g1.opacity_logits - g0.opacity_logits) <= p.max_logit_step + 1e-5).all()
+    assert ((g1.rgb >= 0) & (g1.rgb <= 1)).all()
+    ev = np.linalg.eigvalsh(g1.geometric_covariance())
+    assert (ev > 0).all()
+    moved = np.abs(g1.means - g0.means).max(axis=1) > 0
+    assert moved.sum() > 0.5 * refined.stats.active
+    untouched = np.setdiff1d(np.arange(len(g0)), refined.rows)
+    np.testing.assert_array_equal(g1.means[untouched], g0.means[untouched])
+
+
+@pytest.mark.parametrize('kw', [
+    {'iterations': 0}, {'iterations': 2.5}, {'every': 0}, {'window': 0}, {'width': 2},
+    {'height': 100000}, {'lr_means': 0.0}, {'lr_color': -1.0}, {'lr_opacity': float('nan')},
+    {'depth_weight': -1.0}, {'color_weight': 0.0, 'depth_weight': 0.0, 'silhouette_weight': 0.0},
+    {'min_scale': 0.5, 'max_scale': 0.1}, {'min_logit': 2.0, 'max_logit': 1.0},
+    {'enabled': 'yes'}, {'max_mean_step': float('inf')}, {'torch_threads': -1}])
+def test_invalid_parameters_raise(kw):
+    with pytest.raises(ValueError):
+        RefineParams(**kw)
+
+
+def test_enabled_by_default_only_with_cuda():
+    assert RefineParams().enabled == torch.cuda.is_available()
+
+
+def test_nan_gradient_steps_are_rejected(icl, monkeypatch):
+    real = rf.frame_loss
+
+    def poisoned(out, kf, params):
+        total, parts = real(out, kf, params)
+        # finite value, NaN gradient: the unselected branch of a where() still backpropagates
+        bad = torch.sqrt(-out.alpha.sum() - 1.0)
+        return total + torch.where(torch.tensor(True), torch.zeros_like(bad), bad), parts
+    monkeypatch.setattr(rf, 'frame_loss', poisoned)
+    res = refine_map(icl['map'], icl['kfs'][:1], RefineParams(iterations=3), CPU)
+    assert res.stats.rejected_steps == 3 and res.stats.applied_steps == 0
+    assert not res.stats.accepted and 'rejected' in res.stats.reason
+    assert res.map is icl['map']
+
+
+def test_nan_loss_step_is_rejected_and_the_rest_applied(icl, monkeypatch):
+    real = rf.frame_loss
+    calls = {'n': 0}
+
+    def sometimes_nan(out, kf, params):
+        total, parts = real(out, kf, params)
+        if torch.is_grad_enabled():
+            calls['n'] += 1
+            if calls['n'] == 2:
+                total = total * float('nan')
+        return total, parts
+    monkeypatch.setattr(rf, 'frame_loss', sometimes_nan)
+    res = refine_map(icl['map'], icl['kfs'][:2], RefineParams(iterations=3), CPU)
+    assert res.stats.rejected_steps == 1 and res.stats.applied_steps == 2
+    assert res.stats.accepted and np.isfinite(res.map.means).all()
+
+
+def test_bound_step_reverts_diverged_gaussians_and_clips_steps():
+    p = RefineParams()
+    n = 4
+    start = (torch.zeros(n, 3), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+             torch.full((n, 3), math.log(0.01)), torch.zeros(n), torch.zeros(n, 3))
+    cur = [t.clone() for t in start]
+    cur[0][0] = float('nan')                 # diverged mean
+    cur[1][1] = 0.0                          # collapsed quaternion
+    cur[0][2] = torch.tensor([1.0, 0, 0])    # 1 m step: clipped to max_mean_step
+    cur[2][3] = 10.0                         # log-scale step beyond the trust region
+    cur[3][3] = -50.0                        # logit step beyond the trust region
+    frozen = torch.zeros(n, dtype=torch.bool)
+    assert bound_step(cur, start, frozen, p) == 2
+    assert frozen.tolist() == [True, True, False, False]
+    for t, t0 in zip(cur, start):
+        assert torch.isfinite(t).all()
+        assert torch.equal(t[:2], t0[:2])
+    assert torch.linalg.norm(cur[0][2]).item() == pytest.approx(p.max_mean_step, rel=1e-5)
+    assert cur[2][3].max().item() == pytest.approx(math.log(0.01) + p.max_log_scale_step)
+    assert cur[3][3].item() == pytest.approx(-p.max_logit_step)
+    assert bound_step(cur, start, frozen, p) == 0   # already frozen: not counted again
+
+
+def test_empty_map_and_empty_window_are_no_ops(icl):
+    from semsafe_ros.map import GaussianMap
+    empty = GaussianMap.empty()
+    r = refine_map(empty, icl['kfs'], RefineParams(iterations=2), CPU)
+    assert not r.stats.accepted and r.map is empty and r.stats.reason == 'empty map'
+    r = refine_map(icl['map'], [], RefineParams(iterations=2), CPU)
+    assert not r.stats.accepted and r.map is icl['map']
+
+
+def test_non_finite_map_and_bad_keyframes_raise(icl):
+    g = icl['map'].copy()
+    g.means[3, 1] = np.nan
+    with pytest.raises(ValueError, match='non-finite'):
+        refine_map(g, icl['kfs'], RefineParams(iterations=1), CPU)
+    f = icl['frames'][0]
+    with pytest.raises(ValueError, match='depth'):
+        make_keyframe(f.rgb, f.depth[:100], icl['cam'], f.cam_to_world, W, H)
+    T = f.cam_to_world.copy()
+    T[0, 3] = np.inf
+    with pytest.raises(ValueError, match='cam_to_world'):
+        make_keyframe(f.rgb, f.depth, icl['cam'], T, W, H)
+
+
+def test_refiner_schedule_and_write_back_into_the_fusion(icl):
+    cam, frames = icl['cam'], icl['frames']
+    fusion = GaussianFusion(FusionParams(information=False))
+    ref = MapRefiner(RefineParams(iterations=3, every=2, window=2, width=80, height=60), CPU)
+    due = []
+    for i in MAPPED:
+        f = frames[i]
+        fusion.integrate(f.rgb, f.depth, cam, f.cam_to_world)
+        due.append(ref.add_frame(f.rgb, f.depth, cam, f.cam_to_world))
+    assert due == [False, True, False, True] and len(ref.window) == 2
+    before = fusion.map.copy()
+    res = ref.refine_fusion(fusion)
+    assert res.stats.accepted, res.stats.reason
+    now = fusion.map
+    np.testing.assert_array_equal(now.means, res.map.means)        # current map is refined
+    np.testing.assert_array_equal(now.log_scales, res.map.log_scales)
+    moved = np.nonzero(np.abs(res.map.means - before.means).max(axis=1) > 1e-7)[0]
+    assert len(moved) > 100
+    # the next frame's export keeps the refined means of what it did not re-observe
+    f = frames[HELDOUT[0]]
+    fusion.integrate(f.rgb, f.depth, cam, f.cam_to_world)
+    from scipy.spatial import cKDTree
+    # rows shift when tentative voxels get confirmed, so match Gaussians by position
+    tree = cKDTree(fusion.map.means)
+    same = tree.query(res.map.means[moved])[0] < 1e-9
+    reverted = tree.query(before.means[moved])[0] < 1e-9
+    assert same.mean() > 0.1 and not reverted.any()   # frame 5 re-observes most of it
+    s = ref.summary()
+    assert s['calls'] == 1 and s['accepted_calls'] == 1 and s['loss_after'] < s['loss_before']
+
+
+def test_write_back_into_a_prior_layer(icl):
+    fusion = GaussianFusion(FusionParams(information=False))
+    fusion.load_prior(icl['map'])
+    res = refine_map(fusion.map, icl['kfs'][:2], RefineParams(iterations=2, width=80,
+                                                              height=60), CPU)
+    assert res.stats.accepted, res.stats.reason
+    write_back(fusion, res)
+    for name in ('means', 'quats', 'log_scales', 'opacity_logits', 'f_dc'):
+        np.testing.assert_array_equal(getattr(fusion.prior, name), getattr(res.map, name))
+    np.testing.assert_array_equal(fusion.prior.info, icl['map'].info)
+    stale = refine_map(icl['map'].subset(np.arange(100)), icl['kfs'][:1],
+                       RefineParams(iterations=1), CPU)
+    if stale.stats.accepted:
+        with pytest.raises(ValueError, match='refine the current map'):
+            write_back(fusion, stale)
