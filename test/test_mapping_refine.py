@@ -239,3 +239,38 @@ def test_write_back_into_a_prior_layer(icl):
     if stale.stats.accepted:
         with pytest.raises(ValueError, match='refine the current map'):
             write_back(fusion, stale)
+
+
+def _map_cli(icl_dir, out, *extra):
+    return ['map', '--color', str(icl_dir / 'image/*.jpg'), '--depth', str(icl_dir / 'depth/*.png'),
+            '--poses', str(icl_dir / 'trajectory.log'), '--intrinsics', '525,525,319.5,239.5',
+            '--stride', '10', '--max-frames', '4', '--no-information', '--out', str(out),
+            '--json', *extra]
+
+
+def test_cli_refine_reports_time_and_losses(icl_dir, tmp_path, capsys):
+    import json
+
+    from semsafe_ros.cli import main
+    from semsafe_ros.map import read_ply
+    out = tmp_path / 'r.ply'
+    rc = main(_map_cli(icl_dir, out, '--refine', '--refine-iters', '2', '--refine-every', '2',
+                       '--refine-resolution', '80x60'))
+    o = capsys.readouterr()
+    assert rc == 0, o.err
+    d = json.loads(o.out)
+    assert d['frames'] == 4 and d['gaussians'] > 1000           # existing keys kept
+    assert d['refine'] is True and d['refine_iters'] == 2 and d['refine_calls'] == 2
+    assert d['refine_resolution'] == '80x60' and d['refine_seconds'] > 0
+    assert d['refine_loss_after'] <= d['refine_loss_before']
+    g = read_ply(str(out))
+    g.validate()
+    assert len(g) == d['gaussians']
+    rc = main(_map_cli(icl_dir, out, '--no-refine', '--max-frames', '2'))
+    d = json.loads(capsys.readouterr().out)
+    assert rc == 0 and d['refine'] is False and d['refine_calls'] == 0
+    assert d['refine_loss_before'] is None
+    rc = main(_map_cli(icl_dir, out, '--refine', '--refine-resolution', '80by60'))
+    assert rc == 1 and '--refine-resolution' in capsys.readouterr().err
+    rc = main(_map_cli(icl_dir, out, '--refine', '--refine-iters', '0'))
+    assert rc == 1 and 'iterations' in capsys.readouterr().err

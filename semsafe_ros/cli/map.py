@@ -33,6 +33,22 @@ def add_parser(sub):
     p.add_argument('--max-frames', type=int, default=None, help='stop after this many frames')
     p.add_argument('--holdout-every', type=int, default=0,
                    help='leave out every N-th frame (index %% N == 0) for --evaluate')
+    g = p.add_mutually_exclusive_group()
+    g.add_argument('--refine', dest='refine', action='store_true', default=None,
+                   help='photometric + depth refinement of the Gaussians in view of a window of '
+                        'keyframes with the torch renderer, every --refine-every frames '
+                        '(default: on with CUDA, off on CPU)')
+    g.add_argument('--no-refine', dest='refine', action='store_false',
+                   help='no photometric refinement')
+    p.add_argument('--refine-iters', type=int, default=None,
+                   help='Adam iterations per refinement call (default: RefineParams, 10)')
+    p.add_argument('--refine-every', type=int, default=None,
+                   help='every k-th frame is a keyframe and triggers a refinement call '
+                        '(default: RefineParams, 10)')
+    p.add_argument('--refine-window', type=int, default=None,
+                   help='keyframes in the refinement window (default: RefineParams, 4)')
+    p.add_argument('--refine-resolution', default=None,
+                   help='refinement render size WxH (default: RefineParams, 160x120)')
     p.add_argument('--evaluate', action='store_true',
                    help='also score the map: accuracy against an Open3D TSDF of the mapped '
                         'frames, the naive voxel-downsampled baseline, and (with '
@@ -61,6 +77,26 @@ def build(args):
     return seq, camera, params, skip
 
 
+def refine_params(args):
+    """RefineParams from the --refine* flags (None fields keep the dataclass defaults)."""
+    from semsafe_ros.mapping.refine import RefineParams
+    kw = {}
+    if args.refine is not None:
+        kw['enabled'] = args.refine
+    for flag, name in (('refine_iters', 'iterations'), ('refine_every', 'every'),
+                       ('refine_window', 'window')):
+        if getattr(args, flag) is not None:
+            kw[name] = getattr(args, flag)
+    if args.refine_resolution:
+        try:
+            w, h = (int(v) for v in args.refine_resolution.lower().split('x'))
+        except ValueError:
+            raise ValueError(f"--refine-resolution must be WxH (e.g. 160x120), got "
+                             f"{args.refine_resolution!r}") from None
+        kw['width'], kw['height'] = w, h
+    return RefineParams(**kw)
+
+
 def run(args):
     import json
     import resource
@@ -69,8 +105,15 @@ def run(args):
     from semsafe_ros.mapping.fusion import map_sequence
 
     seq, camera, params, skip = build(args)
+    rparams = refine_params(args)
     prior = read_ply(args.prior) if args.prior else None
-    fusion, st = map_sequence(seq, camera, params, args.stride, skip, prior, args.max_frames)
+    refiner = None
+    if rparams.enabled:
+        from semsafe_ros.mapping.refine import map_sequence_refined
+        fusion, st, refiner = map_sequence_refined(seq, camera, params, rparams, args.stride,
+                                                   skip, prior, args.max_frames)
+    else:
+        fusion, st = map_sequence(seq, camera, params, args.stride, skip, prior, args.max_frames)
     gmap = fusion.map
     write_ply(args.out, gmap)
     out = {'frames': st['frames'], 'gaussians': len(gmap), 'fps': round(st['fps'], 2),
@@ -83,6 +126,7 @@ def run(args):
            'peak_rss_megabytes': round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            'information': params.information, 'info_every': params.info_every, 'voxel_size': params.voxel_size,
            'pixel_stride': params.pixel_stride, 'out': args.out}
+    out.update(refine_report(rparams, refiner))
     if args.evaluate:
         from semsafe_ros.mapping.evaluation import evaluate_map
         out['evaluation'] = evaluate_map(gmap, seq, camera, st['indices'],
@@ -93,3 +137,22 @@ def run(args):
         for k, v in out.items():
             print(f'{k:>20}: {v}')
     return 0
+
+
+def refine_report(rparams, refiner) -> dict:
+    """The refine_* keys of the report (present with --no-refine too, with nulls)."""
+    s = refiner.summary() if refiner is not None else {}
+
+    def r(v, nd):
+        return None if v is None else round(float(v), nd)
+    return {'refine': rparams.enabled, 'refine_iters': rparams.iterations,
+            'refine_every': rparams.every, 'refine_window': rparams.window,
+            'refine_resolution': f'{rparams.width}x{rparams.height}',
+            'refine_calls': s.get('calls', 0), 'refine_accepted_calls': s.get('accepted_calls', 0),
+            'refine_seconds': r(s.get('seconds', 0.0), 3),
+            'refine_ms_per_call': r(1e3 * s['seconds_per_call'], 1) if s.get('calls') else None,
+            'refine_loss_before': r(s.get('loss_before'), 6),
+            'refine_loss_after': r(s.get('loss_after'), 6),
+            'refine_rejected_steps': s.get('rejected_steps', 0),
+            'refine_reverted': s.get('reverted', 0),
+            'refine_device': str(refiner.device) if refiner is not None else None}
