@@ -1,0 +1,164 @@
+"""The CAAP-style baseline: expected-information field, ascent direction, alignment barrier."""
+import math
+
+import numpy as np
+import pytest
+
+from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
+from semsafe_ros.control.dynamics import Unicycle
+from semsafe_ros.map import GaussianMap, PositionUncertainty
+from semsafe_ros.perception.caap import (CaapField, CaapParams, _BucketGrid,
+                                         normalised_uncertainty)
+
+FOV = math.radians(62.0)
+
+
+def point_map(means, info_scale=None):
+    means = np.asarray(means, float).reshape(-1, 3)
+    n = len(means)
+    g = GaussianMap.from_covariances(means, np.broadcast_to(1e-4 * np.eye(3), (n, 3, 3)).copy(),
+                                     opacity=np.full(n, 0.9))
+    if info_scale is not None:
+        g.info = np.asarray(info_scale, float).reshape(-1)[:, None, None] * np.eye(3)
+    return g
+
+
+def test_normalised_uncertainty_spans_prior_to_known():
+    unc = PositionUncertainty(reg=1.0 / 0.15 ** 2)
+    g = point_map([[0, 0, 0], [1, 0, 0], [2, 0, 0]], info_scale=[0.0, unc.reg * 3, 1e8])
+    s = normalised_uncertainty(g, unc)
+    assert s[0] == pytest.approx(1.0)
+    assert s[1] == pytest.approx(0.5)            # (H + reg) = 4 reg: std halves
+    assert s[2] < 1e-3
+    g.info = None
+    assert np.all(normalised_uncertainty(g, unc) == 0.0)   # no info and prior_var 0: known
+    assert np.all(normalised_uncertainty(g, PositionUncertainty(prior_var=0.01)) == 1.0)
+
+
+def test_information_matches_the_formula():
+    means = np.array([[1.0, 0.0, 0.3], [0.5, 0.8, 0.3], [-1.0, 0.0, 0.3], [3.0, 0.0, 0.3]])
+    sigma = np.array([1.0, 0.5, 1.0, 1.0])
+    p = CaapParams(fov=FOV)
+    f = CaapField(means, sigma, p)
+    pose = np.array([0.0, 0.0, 0.25, 0.0])
+    d = np.linalg.norm(means[:, :2], axis=1)
+    phi = np.abs(np.arctan2(means[:, 1], means[:, 0]))
+    terms = np.exp(-2 * d) * sigma / (1 + np.exp(-30 * (FOV / 2 - phi)))
+    terms[d > 2.5] = 0.0                          # the one 3 m away is out of the radius
+    assert f.information(pose)[0] == pytest.approx(terms.sum(), rel=1e-9)
+    # behind the robot counts ~nothing; straight ahead counts ~exp(-2 d) sigma
+    assert terms[2] < 1e-6 * terms[0]
+    # batch == one by one, and a (K, 3) (x, y, yaw) pose is the same pose
+    poses = np.array([[0, 0, 0.25, 0.0], [0.2, -0.1, 0.25, 1.0], [-0.5, 0.4, 0.25, -2.0]])
+    batch = f.information(poses)
+    single = [f.information(q)[0] for q in poses]
+    assert np.allclose(batch, single)
+    assert np.allclose(f.information(poses[:, [0, 1, 3]]), batch)
+
+
+def test_direction_points_to_the_uncertain_gaussian_and_barrier_value():
+    target = np.array([1.2, 0.6, 0.3])
+    f = CaapField(target[None], [1.0], CaapParams(fov=FOV))
+    yaw = math.atan2(0.6, 1.2)
+    v = f.evaluate([0.0, 0.0, 0.25, yaw])
+    assert v.active
+    bearing = target[:2] / np.linalg.norm(target[:2])
+    assert v.direction @ bearing > 0.99          # ascent of exp(-2 d): straight toward it
+    assert v.h_p == pytest.approx(float(v.direction @ [math.cos(yaw), math.sin(yaw)])
+                                  - math.cos(math.pi / 4))
+    assert v.h_p > 0.25
+    # facing away the sigmoid leaves nothing of it (e^-30 and less): no direction, no row
+    away = f.evaluate([0.0, 0.0, 0.25, yaw + math.pi])
+    assert not away.active and away.row() is None
+    # just outside the field of view the ascent is sideways (bringing it into view):
+    # the heading is more than 45 deg off n and the barrier is violated
+    edge = f.evaluate([0.0, 0.0, 0.25, yaw - math.radians(40)])
+    assert edge.active and edge.h_p < 0 and edge.grad_pose[3] > 0   # turning toward it helps
+
+
+def test_known_gaussians_give_no_direction():
+    f = CaapField(np.array([[1.0, 0.0, 0.3]]), [0.0])        # sigma 0: nothing to gain
+    v = f.evaluate([0, 0, 0.25, 0.0])
+    assert not v.active and v.row() is None and math.isnan(v.h_p)
+    far = CaapField(np.array([[10.0, 0.0, 0.3]]), [1.0])    # beyond the radius
+    assert far.evaluate([0, 0, 0.25, 0.0]).row() is None
+    empty = CaapField.from_map(GaussianMap.empty(), PositionUncertainty(reg=44.0))
+    assert len(empty) == 0 and empty.evaluate([0, 0, 0, 0]).row() is None
+
+
+def test_pose_gradient_matches_finite_differences_of_h():
+    """d h_p / d(x, y, yaw), including the part through n, against central differences of
+    h_p itself (a softer sigmoid and small internal steps, so that h_p is smooth at the
+    scale of the check's step)."""
+    rng = np.random.default_rng(3)
+    means = np.column_stack([rng.uniform(-2, 2, (60, 2)), np.full(60, 0.3)])
+    p = CaapParams(fov=FOV, sharpness=5.0, fd_step=0.005, fd_yaw=0.005)
+    f = CaapField(means, rng.uniform(0.2, 1.0, 60), p)
+    checked = 0
+    for q in ([0.1, -0.2, 0.25, 0.4], [-0.3, 0.5, 0.25, 2.5], [0.4, 0.1, 0.25, -1.2]):
+        q = np.array(q)
+        v = f.evaluate(q)
+        assert v.active
+        for k in (0, 1, 3):
+            e = np.zeros(4)
+            e[k] = 1e-3
+            fd = (f.evaluate(q + e).h_p - f.evaluate(q - e).h_p) / 2e-3
+            assert v.grad_pose[k] == pytest.approx(fd, rel=0.05, abs=0.02), (q, k)
+        assert v.grad_pose[2] == 0.0
+        checked += 1
+    # without the part through n only the explicit <e_perp, n> is left
+    f0 = CaapField(means, f.sigma, CaapParams(fov=FOV, position_gradient=False))
+    v0 = f0.evaluate(np.array([0.1, -0.2, 0.25, 0.4]))
+    assert v0.grad_pose[:3].tolist() == [0.0, 0.0, 0.0]
+    assert v0.grad_pose[3] == pytest.approx(-math.sin(0.4) * v0.direction[0]
+                                            + math.cos(0.4) * v0.direction[1])
+
+
+def test_from_map_filters_opacity_and_reads_information():
+    unc = PositionUncertainty(reg=44.0)
+    g = point_map([[1.0, 0.0, 0.3], [1.0, 0.3, 0.3]], info_scale=[0.0, 1e9])
+    f = CaapField.from_map(g, unc)
+    assert len(f) == 2
+    assert np.allclose(np.sort(f.sigma), [math.sqrt(44.0 / (1e9 + 44.0)), 1.0])
+    g.opacity_logits[:] = -10.0
+    g.invalidate()
+    assert len(CaapField.from_map(g, unc)) == 0   # below opacity_min: not counted
+
+
+def test_bucket_grid_radius_query_is_exact():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-5, 5, (2000, 2))
+    grid = _BucketGrid(xy, 1.3)
+    for c, r in (([0, 0], 1.3), ([4.9, -4.9], 2.0), ([20, 20], 1.0), ([1.1, 2.2], 0.4)):
+        got = np.sort(grid.near(np.array(c, float), r))
+        want = np.flatnonzero(np.linalg.norm(xy - c, axis=1) <= r)
+        assert np.array_equal(got, want)
+
+
+def test_bad_input_is_rejected():
+    f = CaapField(np.array([[1.0, 0.0, 0.3]]), [1.0])
+    with pytest.raises(ValueError):
+        f.evaluate([0, 0, np.nan, 0])
+    with pytest.raises(ValueError):
+        f.evaluate([0, 0, 0])
+    with pytest.raises(ValueError):
+        CaapField(np.zeros((2, 3)), [1.0])
+    with pytest.raises(ValueError):
+        CaapParams(fov=0.0)
+    # NaN means are ignored, not propagated
+    g = CaapField(np.array([[np.nan, 0, 0], [1.0, 0.0, 0.3]]), [1.0, 1.0])
+    assert len(g) == 1 and np.isfinite(g.evaluate([0, 0, 0.25, 0.0]).h_p)
+
+
+def test_qp_turns_the_robot_toward_the_ascent_direction():
+    """The CAAP row in the real CBF-QP: with an uncertain Gaussian just out of view to the
+    left and a nominal command straight on, the filter turns left."""
+    f = CaapField(np.array([[0.0, 1.5, 0.3]]), [1.0], CaapParams(fov=FOV))   # to the left
+    dyn = Unicycle(v_max=0.5, z=0.25)
+    ctrl = CbfQpController(dyn, QpParams(dt=0.1))
+    x = np.array([0.0, 0.0, math.radians(40)])    # 50 deg off it: just out of view
+    v = f.evaluate(dyn.pose(x))
+    assert v.active and v.h_p < 0
+    r = ctrl.step(x, np.array([0.3, 0.0]), (1.0, np.zeros(3), np.zeros((3, 3))), perception=v.row())
+    assert r.ok and r.u[1] > 0.05                 # omega > 0: turning left, toward n
+    assert 'perception' in r.active
