@@ -21,6 +21,13 @@ gaussian_mapper:
     information_every: 10
     prior_map: ''
     save_path: gaussian_map.ply
+    refine:                # photometric refinement (semsafe_ros.mapping.refine)
+      mode: auto           # auto: on where CUDA exists (seconds per call on a CPU), on, off
+      iterations: 10
+      every: 10            # every k-th fused frame: a keyframe and a refinement call
+      window: 4
+      width: 160
+      height: 120
 
 semantic_labeler:
   ros__parameters:

@@ -274,3 +274,49 @@ def test_cli_refine_reports_time_and_losses(icl_dir, tmp_path, capsys):
     assert rc == 1 and '--refine-resolution' in capsys.readouterr().err
     rc = main(_map_cli(icl_dir, out, '--refine', '--refine-iters', '0'))
     assert rc == 1 and 'iterations' in capsys.readouterr().err
+
+
+@pytest.mark.ros
+def test_mapper_node_refines_every_k_frames(icl_dir):
+    from rclpy.serialization import deserialize_message
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from ros_harness import Graph
+    from semsafe_ros.ros.bag import iter_bag
+    from semsafe_ros.ros.mapper_node import GaussianMapperNode
+    from test_ros_bag import ICL_BAG
+    cls = {'/odom': Odometry, '/camera/color/image_raw': Image,
+           '/camera/depth/image_raw': Image, '/camera/camera_info': CameraInfo}
+    frames, odoms = {}, []
+    for m in iter_bag(ICL_BAG, list(cls)):
+        if m.log_time_ns > 1_700_000_002 * 10**9:
+            break
+        msg = deserialize_message(m.data, cls[m.topic])
+        if m.topic == '/odom':
+            odoms.append(msg)
+        else:
+            frames.setdefault(m.log_time_ns, {})[m.topic] = msg
+    g = Graph('refine')
+    try:
+        auto = g.add(GaussianMapperNode, information=False)
+        assert (auto.refiner is not None) == torch.cuda.is_available()
+        g.remove(auto)
+        with pytest.raises(ValueError, match='refine.mode'):
+            g.add(GaussianMapperNode, **{'refine.mode': 'sometimes'})
+        mapper = g.add(GaussianMapperNode, information=False, **{
+            'refine.mode': 'on', 'refine.every': 2, 'refine.iterations': 2,
+            'refine.width': 80, 'refine.height': 60})
+        for o in odoms:
+            mapper.on_odom(o)
+        for t in sorted(frames)[:4]:
+            f = frames[t]
+            mapper.on_info(f['/camera/camera_info'])
+            mapper.on_rgb(f['/camera/color/image_raw'])
+            mapper.on_depth(f['/camera/depth/image_raw'])
+        c = mapper.diag.counters
+        assert c['frames_fused'] == 4 and c['refine_calls'] == 2
+        assert c.get('refine_failed', 0) == 0 and c.get('refine_accepted', 0) >= 1
+        assert len(mapper.refiner.window) == 2
+    finally:
+        g.close()

@@ -148,12 +148,13 @@ class Keyframe:
 
 
 def make_keyframe(rgb, depth, camera, cam_to_world, width: int, height: int, index: int = 0,
-                  device=None) -> Keyframe:
+                  device=None, min_depth: float = 0.0, max_depth: float = math.inf) -> Keyframe:
     """Downsample one registered RGB-D frame to ``width x height``.
 
     Colour is area-averaged (the low-pass a low-resolution render corresponds to); depth is
     sampled at the low-resolution pixel centres (averaging across a depth edge would invent
-    surfaces). ``depth`` is float metres with NaN/0/inf invalid.
+    surfaces). ``depth`` is float metres; NaN, inf and values outside
+    ``(min_depth, max_depth]`` (and <= 0) are invalid.
     """
     import torch
     import torch.nn.functional as F
@@ -176,7 +177,8 @@ def make_keyframe(rgb, depth, camera, cam_to_world, width: int, height: int, ind
     vs = np.minimum(((np.arange(height) + 0.5) * H / height).astype(np.int64), H - 1)
     us = np.minimum(((np.arange(width) + 0.5) * W / width).astype(np.int64), W - 1)
     d = depth[np.ix_(vs, us)]
-    ok = np.isfinite(d) & (d > 0)
+    with np.errstate(invalid='ignore'):
+        ok = np.isfinite(d) & (d > max(min_depth, 0.0)) & (d <= max_depth)
     d = np.where(ok, d, 0.0).astype(np.float32)
     return Keyframe(int(index), c.clamp(0, 1).contiguous(), torch.as_tensor(d, device=device),
                     torch.as_tensor(ok, device=device), camera.scaled(width, height), T)
@@ -433,14 +435,15 @@ class MapRefiner:
         self.frames = 0
         self.history: List[RefineStats] = []
 
-    def add_frame(self, rgb, depth, camera, cam_to_world) -> bool:
+    def add_frame(self, rgb, depth, camera, cam_to_world, min_depth: float = 0.0,
+                  max_depth: float = math.inf) -> bool:
         """Count a fused frame; every ``every``-th becomes a keyframe. True: a call is due."""
         self.frames += 1
         if self.frames % self.params.every:
             return False
         p = self.params
         self.window.append(make_keyframe(rgb, depth, camera, cam_to_world, p.width, p.height,
-                                         self.frames, self.device))
+                                         self.frames, self.device, min_depth, max_depth))
         return True
 
     def refine(self, gmap: GaussianMap) -> RefineResult:

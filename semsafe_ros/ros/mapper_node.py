@@ -13,6 +13,11 @@ a log line and a diagnostic counter.
 The map goes out on ``map/gaussians`` (transient-local) at ``publish_rate_hz``
 when it changed. ``~/save_map`` (std_srvs/Trigger) writes it as PLY to
 ``save_path``; ``prior_map`` starts from a PLY.
+
+``refine.*``: photometric + depth refinement (:mod:`semsafe_ros.mapping.refine`) of the
+Gaussians in view of the last ``refine.window`` keyframes, every ``refine.every`` fused
+frames, in the fusion callback; ``refine.mode`` auto turns it on only where CUDA exists
+(a call takes seconds on a CPU).
 """
 from __future__ import annotations
 
@@ -76,6 +81,18 @@ class GaussianMapperNode(Node):
         P['prior_map'] = declare(self, 'prior_map', '', 'PLY to start from ("" = empty)')
         P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
                                  'writes the PLY')
+        P['refine.mode'] = declare(self, 'refine.mode', 'auto', 'photometric refinement: '
+                                   'auto (on where CUDA exists), on or off')
+        P['refine.iterations'] = declare(self, 'refine.iterations', 10, 'Adam iterations '
+                                         'per refinement call', 1, 10000)
+        P['refine.every'] = declare(self, 'refine.every', 10, 'every k-th fused frame is a '
+                                    'keyframe and triggers a refinement call', 1, 100000)
+        P['refine.window'] = declare(self, 'refine.window', 4, 'keyframes refined against '
+                                     '(the most recent)', 1, 1000)
+        P['refine.width'] = declare(self, 'refine.width', 160, 'refinement render width '
+                                    '[px]', 8, 4096)
+        P['refine.height'] = declare(self, 'refine.height', 120, 'refinement render height '
+                                     '[px]', 8, 4096)
         from ..mapping.fusion import FusionParams, GaussianFusion
         self.fusion = GaussianFusion(FusionParams(
             voxel_size=P['voxel_size'], pixel_stride=P['pixel_stride'],
@@ -88,6 +105,7 @@ class GaussianMapperNode(Node):
                 raise FileNotFoundError(f'prior_map {P["prior_map"]!r} not found')
             self.fusion.load_prior(read_ply(P['prior_map']))
         self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
+        self.refiner = _make_refiner(P)
 
         self.camera = None          # PinholeCamera from CameraInfo
         self.rgb = collections.deque(maxlen=30)    # (stamp, msg)
@@ -246,8 +264,31 @@ class GaussianMapperNode(Node):
         self.diag.set('map_gaussians', st.gaussians)
         self.diag.set('invalid_depth_fraction', bad)
         self.diag.status(Diagnostics.OK, 'mapping')
+        if self.refiner is not None and self.refiner.add_frame(
+                rgb, depth, self.camera, T_base @ self.base_T_cam, self._p['min_depth'],
+                self._p['max_depth']):
+            self._refine()
         if self.diag.counters.get('maps_published', 0) == 0:
             self.publish_map()  # the first map goes out at once: everyone downstream waits for it
+
+    def _refine(self):
+        try:
+            res = self.refiner.refine_fusion(self.fusion)
+        except ValueError as e:
+            self.diag.count('refine_failed')
+            self.log('error', 'refine', f'refinement failed: {e}')
+            return
+        st = res.stats
+        self.diag.count('refine_calls')
+        self.diag.set('refine_ms', 1e3 * st.seconds)
+        if st.accepted:
+            self.diag.count('refine_accepted')
+            self.diag.set('refine_loss_before', st.loss_before)
+            self.diag.set('refine_loss_after', st.loss_after)
+            self.diag.set('map_gaussians', len(self.fusion))
+            self.dirty = True
+        else:
+            self.log('info', 'refine', f'refinement left the map unchanged: {st.reason}')
 
     # ------------------------------------------------------------------ output
     def publish_map(self):
@@ -272,6 +313,22 @@ class GaussianMapperNode(Node):
             response.success, response.message = False, f'could not save to {path}: {e}'
         self.get_logger().info(response.message)
         return response
+
+
+def _make_refiner(P):
+    """A MapRefiner from the refine.* parameters, or None when refinement is off."""
+    mode = P['refine.mode'].strip().lower()
+    if mode not in ('auto', 'on', 'off'):
+        raise ValueError(f"refine.mode must be auto, on or off, got {P['refine.mode']!r}")
+    from ..mapping.refine import MapRefiner, RefineParams
+    params = RefineParams(iterations=P['refine.iterations'], every=P['refine.every'],
+                          window=P['refine.window'], width=P['refine.width'],
+                          height=P['refine.height'])
+    if mode == 'on':
+        params.enabled = True
+    elif mode == 'off':
+        params.enabled = False
+    return MapRefiner(params) if params.enabled else None
 
 
 def _interpolate(T0, T1, a: float):
