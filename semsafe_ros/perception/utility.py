@@ -71,10 +71,14 @@ class PerceptionParams:
     near: float = 0.05               # [m] near plane
     far: float = 50.0                # [m] far plane
     path_length: float = 2.0         # [m] default nominal path: straight ahead along yaw
-    gradient: str = 'fd'             # 'fd' (smoothed central differences) or 'autograd'
+    model: str = 'exact'             # 'footprint' (closed form, render.footprint) or 'exact'
+                                     # (the pair renderer, render.information)
+    gradient: str = 'auto'           # 'fd' (smoothed central differences), 'autograd', or
+                                     # 'auto': the model's default (footprint: autograd, exact: fd)
     fd_pixels: float = 3.0           # central-difference step, in rendered pixels: yaw step
                                      # fd_pixels / fx, position step that times the median depth
     dtype: str = 'float32'           # render precision (float64 for derivative checks)
+    footprint: Optional[object] = None  # model='footprint' settings (None: defaults)
 
     def __post_init__(self):
         for name in ('resolution', 'info_resolution'):
@@ -85,8 +89,17 @@ class PerceptionParams:
                 and self.path_length >= 0 and np.isfinite(self.info_threshold)
                 and self.fd_pixels > 0):
             raise ValueError(f'invalid PerceptionParams {self}')
-        if self.gradient not in ('autograd', 'fd'):
-            raise ValueError(f"gradient must be 'autograd' or 'fd', got {self.gradient!r}")
+        if self.model not in ('footprint', 'exact'):
+            raise ValueError(f"model must be 'footprint' or 'exact', got {self.model!r}")
+        if self.gradient not in ('auto', 'autograd', 'fd'):
+            raise ValueError(f"gradient must be 'auto', 'autograd' or 'fd', got {self.gradient!r}")
+
+    @property
+    def gradient_mode(self) -> str:
+        """'fd' or 'autograd': ``gradient`` with 'auto' resolved for the model."""
+        if self.gradient != 'auto':
+            return self.gradient
+        return 'autograd' if self.model == 'footprint' else 'fd'
         if self.dtype not in ('float32', 'float64'):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
@@ -160,6 +173,7 @@ class PerceptionUtility:
         self.device = default_device() if device is None else torch.device(device)
         self.dtype = getattr(torch, params.dtype)
         self._tensors = map_tensors(gmap, self.device, self.dtype)  # render inputs, built once
+        self._footprint = None
         self._obstacles = np.flatnonzero(gmap.opacity_mask(params.opacity_min))
         self._mask = TrajectoryMask(gmap.means[self._obstacles], params.mask, min_rho_fn)
         self._renderable = np.flatnonzero(gmap.opacity >= params.render_opacity_min)
@@ -269,9 +283,11 @@ class PerceptionUtility:
         ids = np.asarray(ids, dtype=np.int64)
         M = len(ids)
         info, grad, visible, rendered = 0.0, np.zeros(4), 0, 0
-        if M:
+        if M and self.params.model == 'footprint':
+            info, grad, visible, rendered = self._footprint_value(pose, ids, gradient)
+        elif M:
             T = camera_to_world(pose, self.mount)
-            fd = gradient and self.params.gradient == 'fd'
+            fd = gradient and self.params.gradient_mode == 'fd'
             rendered_ids, target, steps = self.view_set(T, ids, fd=fd)
             visible, rendered = len(target), len(rendered_ids)
             if visible:
@@ -288,6 +304,59 @@ class PerceptionUtility:
                                grad_pose=np.asarray(grad, dtype=np.float64), masked=M,
                                visible=visible, rendered=rendered,
                                time_ms=1e3 * (time.perf_counter() - t0))
+
+    # ---- the closed-form model (render.footprint) ------------------------------
+    def footprint_model(self):
+        """The map's :class:`~semsafe_ros.render.footprint.FootprintModel` (built on first use)."""
+        if self._footprint is None:
+            from semsafe_ros.render.footprint import FootprintModel
+            self._footprint = FootprintModel(self._tensors, self.params.footprint)
+        return self._footprint
+
+    def _footprint_value(self, pose, ids, gradient):
+        """(I, grad, visible, rendered) with the closed-form blocks: I = c sum_i tr(H_i P_i^-1)."""
+        import torch
+        fm = self.footprint_model()
+        M = len(ids)
+        scale = self.pixel_scale / (3.0 * M)
+        if self.gmap.info is None:   # P = reg I
+            w = torch.eye(3, dtype=torch.float64, device=self.device).expand(M, 3, 3) / self.params.reg
+        else:
+            w = torch.as_tensor(np.linalg.inv(prior_information(self.gmap.info, ids, self.params.reg)),
+                                device=self.device)
+        diag = {}
+
+        def info_at(T):
+            H, d = fm.information(T, ids, self.render_camera, self.noise, self.params.near,
+                                  self.params.far)
+            diag.update(d)
+            return scale * (H.double() * w).sum()   # tr(H P^-1), both symmetric
+        grad = np.zeros(4)
+        mode = self.params.gradient_mode
+        if gradient and mode == 'autograd':
+            pose_t = torch.tensor(pose, dtype=torch.float64, requires_grad=True)
+            val = info_at(camera_to_world_torch(pose_t, self.mount))
+            if val.requires_grad:
+                (g,) = torch.autograd.grad(val, pose_t, allow_unused=True)
+                grad = np.zeros(4) if g is None else g.detach().cpu().numpy()
+            info = float(val.detach())
+        else:
+            with torch.no_grad():
+                info = float(info_at(camera_to_world(pose, self.mount)))
+                vis = dict(diag)
+                if gradient and info != 0.0:
+                    T = camera_to_world(pose, self.mount)
+                    z = (self.gmap.means[ids] - T[:3, 3]) @ T[:3, 2]
+                    z = z[z > self.params.near]
+                    dp, dyaw = self.fd_steps(float(np.median(z)) if len(z) else 1.0)
+                    for k, h in enumerate((dp, dp, dp, dyaw)):
+                        e = np.zeros(4)
+                        e[k] = h
+                        hi = float(info_at(camera_to_world(pose + e, self.mount)))
+                        lo = float(info_at(camera_to_world(pose - e, self.mount)))
+                        grad[k] = (hi - lo) / (2 * h)
+                diag = vis
+        return info, grad, diag.get('visible', 0), diag.get('rendered', 0)
 
     def _utility(self, ts, target, prior, cam_to_world, differentiable):
         from semsafe_ros.render.information import information_utility, position_information
