@@ -13,6 +13,7 @@ EXPERIMENTS = {
     'safety-table': 'semsafe_ros.experiments.safety_table',
     'semantic': 'semsafe_ros.experiments.semantic',
     'ackermann': 'semsafe_ros.experiments.ackermann',
+    'active-perception': 'semsafe_ros.experiments.active_perception',
 }
 
 

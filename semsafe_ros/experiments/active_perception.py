@@ -1,0 +1,593 @@
+"""`active-perception` (paper Fig. 2, section IV): ours against CAAP-style and safety-only.
+
+A unicycle crosses a procedural scene it knows only in part, mapping it online
+from the simulator's rendered RGB-D frames, with three methods that share
+everything but the perception row: start and goal, limits and dynamics, the
+composite safety barrier, the CBF-QP (piqp), the mapper and the A* replanner.
+
+What the robot knows (:func:`partial_prior`): a sparse prior of the scene,
+``prior_fraction`` of the ground-truth splat's Gaussians (floor removed) with
+no accumulated information, i.e. ``Sigma_pos = prior_std^2 I`` (the barrier's
+and the perception utility's regulariser is ``reg = 1 / prior_std^2``); a
+fraction ``unknown_fraction`` of the non-wall objects is absent from it. Each
+``camera_every``-th step the world renders a frame that the mapper library
+(:class:`~semsafe_ros.mapping.fusion.GaussianFusion`, in process) fuses on top
+of the prior: new surfaces become Gaussians, Gaussians seen through are pruned
+and every Gaussian in view accumulates its position information ``H_i``, which
+shrinks its ``Sigma_pos``. The barrier (``bound_low`` of the certified soft-
+min, AV@R clearance with ``Sigma_geo + Sigma_pos``), the occupancy grid of
+the planner and the perception inputs are rebuilt from each new map; the
+planner replans when its path becomes blocked or the robot leaves it.
+
+This is the mechanism that lets perception buy speed: an unobserved prior
+Gaussian's clearance is ``c_eps prior_std`` smaller than an observed one's,
+so near unobserved obstacles h_s is small and the unicycle's safety row
+``(grad h_s . e) v >= -gamma h_s`` caps the speed; observing the Gaussians
+the path passes removes that cap.
+
+Methods (``perception_every``: the perception row is evaluated every k-th
+step and held in between, the same for both perception methods):
+
+- ``ours``: :class:`~semsafe_ros.perception.utility.PerceptionUtility` on the
+  current map with the trajectory mask on the current A* path (the next
+  ``horizon`` metres), ``h_p = I - I_c`` and its pose gradient;
+- ``caap``: :class:`~semsafe_ros.perception.caap.CaapField` on the same map,
+  ``h_p = <heading, n> - cos 45 deg`` with ``n`` the ascent direction of the
+  expected-information field;
+- ``safety-only``: no perception row.
+
+Ground truth (collisions, clearance) comes from the scene's meshes,
+independent of the map. Reported per scene kind (median over seeds): goal
+time, path length, mean speed, mean h_s, mean h_p; a trajectory figure marks
+the steps where the perception row is binding (yellow) or relaxed by the
+slack (red).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from .common import Output, markdown_table, pyplot
+
+NAME = 'active-perception'
+METHODS = ('ours', 'caap', 'safety-only')
+OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's obstacles
+
+
+@dataclass
+class Settings:
+    kinds: Sequence[str] = ('room', 'corridor', 'office')
+    seeds: int = 5                   # scenes per kind: seed .. seed + seeds - 1
+    methods: Sequence[str] = METHODS
+    steps: int = 1200                # time limit steps * dt
+    dt: float = 0.1
+    v_des: float = 0.5               # pure-pursuit cruise speed = the unicycle's v_max
+    lookahead: float = 0.6
+    robot_radius: float = 0.2
+    height: float = 0.25             # robot centre height (barrier evaluated there)
+    epsilon: float = 0.1             # c = 0.90
+    margin: float = 0.1              # soft-min conservatism log(M)/beta
+    goal_tolerance: float = 0.3
+    stall_time: float = 20.0         # [s] a run that moves < 0.1 m in this long has stopped
+    # What is known at the start.
+    prior_fraction: float = 0.2      # of the ground-truth splat's Gaussians (floor removed)
+    prior_std: float = 0.25          # [m] position std of a Gaussian no view has informed
+    unknown_fraction: float = 0.5    # of the non-wall objects, absent from the prior
+    # Sensing and mapping.
+    camera_every: int = 3            # a frame every k-th step
+    width: int = 160                 # camera image (fx = 131.25: 62 deg horizontal FOV)
+    height_px: int = 120
+    voxel_size: float = 0.05
+    max_range: float = 4.0
+    # Perception.
+    perception_every: int = 6        # perception row evaluated every k-th step, held between
+    horizon: float = 3.0             # [m] of the A* path ahead in the trajectory mask
+    info_threshold: float = 0.2      # I_c (ours)
+    perception_model: str = 'auto'   # PerceptionParams.model: 'auto' = 'footprint' if present
+    gradient: str = 'fd'             # PerceptionParams.gradient (exact model)
+    lambda_delta: float = 10.0
+    gamma_p: float = 1.0
+    seed: int = 0
+    workers: int = 1
+    cli: str = ''
+
+    def __post_init__(self):
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f'{NAME}: unknown methods {bad}; choose from {", ".join(METHODS)}')
+        if not (self.steps > 0 and self.dt > 0 and self.seeds > 0 and self.camera_every >= 1
+                and self.perception_every >= 1 and 0 < self.prior_fraction <= 1
+                and self.prior_std > 0 and 0 <= self.unknown_fraction <= 1 and self.horizon > 0):
+            raise ValueError(f'{NAME}: invalid settings {self}')
+
+    @classmethod
+    def quick(cls, **kw):
+        base = dict(kinds=('room',), seeds=1, steps=60, perception_every=10)
+        base.update(kw)
+        return cls(**base)
+
+    @property
+    def reg(self) -> float:
+        return 1.0 / self.prior_std ** 2
+
+
+# ---------------------------------------------------------------------------
+# The partly known scene
+# ---------------------------------------------------------------------------
+def partial_prior(scene, fraction: float, unknown_fraction: float, seed: int):
+    """The sparse prior map and the labels of the objects left out of it.
+
+    ``fraction`` of the ground-truth splat's Gaussians (floor removed, kappa 1),
+    without those of a random ``unknown_fraction`` of the non-wall objects, and
+    with no information (``info`` zero): each has ``Sigma_pos = 1/reg I``.
+    Deterministic in ``seed``.
+    """
+    from .closed_loop import controller_map
+    g = controller_map(scene, semantic=False)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 8008]))
+    objs = [o for o in scene.objects if scene.class_of(o.label) not in ('wall', 'floor')
+            and o.label not in ('wall', 'floor')]
+    drop = [o for o in objs if rng.random() < unknown_fraction]
+    keep = rng.random(len(g)) < fraction
+    for o in drop:
+        top = float(o.center[2] + 0.5 * o.size[2])
+        inside = o.footprint_contains(g.means[:, :2], margin=0.03) & (g.means[:, 2] <= top + 0.03)
+        keep &= ~inside
+    prior = g.subset(keep)
+    prior.info = np.zeros((len(prior), 3, 3))
+    prior.invalidate()
+    return prior, [o.label for o in drop]
+
+
+def obstacles(gmap):
+    """The Gaussians the barrier and the grid count: the height band (drops the mapped floor)."""
+    z = gmap.means[:, 2]
+    return gmap.subset((z >= OBSTACLE_Z[0]) & (z <= OBSTACLE_Z[1]))
+
+
+def perception_params_model(name: str):
+    """``PerceptionParams(model=...)`` keyword for ``name`` ('auto': 'footprint' if supported)."""
+    import dataclasses
+    from semsafe_ros.perception.utility import PerceptionParams
+    fields = {f.name for f in dataclasses.fields(PerceptionParams)}
+    if 'model' not in fields:
+        if name not in ('auto', 'exact'):
+            raise ValueError(f"{NAME}: perception model {name!r} is not available "
+                             '(PerceptionParams has no model field)')
+        return {}
+    if name == 'auto':
+        try:
+            PerceptionParams(model='footprint')
+            return {'model': 'footprint'}
+        except (ValueError, TypeError):
+            return {}
+    return {'model': name}
+
+
+# ---------------------------------------------------------------------------
+# One trial
+# ---------------------------------------------------------------------------
+@dataclass
+class Trial:
+    kind: str
+    seed: int
+    method: str
+    t: np.ndarray                 # (K+1,)
+    pose: np.ndarray              # (K+1, 4)
+    h_s: np.ndarray               # (K,) bound_low at each step's state
+    h_p: np.ndarray               # (K,) held perception barrier (nan: no row)
+    delta: np.ndarray             # (K,) perception slack
+    binding: np.ndarray           # (K,) bool: the perception row is active in the QP
+    u: np.ndarray                 # (K, 2)
+    u_ref: np.ndarray
+    clearance: np.ndarray         # (K,) ground-truth clearance
+    sigma_near: np.ndarray        # (K,) mean normalised uncertainty of the Gaussians within 1.5 m
+    reached: bool
+    goal_time: float              # inf when not reached
+    collided: bool
+    qp_failures: int
+    replans: int
+    perception_ms: np.ndarray
+    map_ms: np.ndarray
+    wall_s: float
+    map_size: int
+    dropped: List[str] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+
+class _Maps:
+    """The current map and everything derived from it (rebuilt after each fused frame)."""
+
+    def __init__(self, s: Settings, bounds):
+        from semsafe_ros.control.planner import GridParams, OccupancyGrid
+        from semsafe_ros.map import PositionUncertainty
+        from semsafe_ros.safety.barrier import BarrierParams
+        self.s = s
+        self.unc = PositionUncertainty(reg=s.reg)
+        self.bp = BarrierParams(epsilon=s.epsilon, robot_radius=s.robot_radius,
+                                margin=s.margin, uncertainty=self.unc)
+        gp = GridParams(resolution=0.1, z_min=OBSTACLE_Z[0], z_max=OBSTACLE_Z[1],
+                        opacity_min=0.1, robot_radius=s.robot_radius, inflation_margin=0.1)
+        lo, hi = bounds
+        self.grid = OccupancyGrid.from_map(_empty_map(), gp, bounds=(lo[0], lo[1], hi[0], hi[1]))
+        self._in_grid = None
+        self.gmap = None
+        self.barrier = None
+
+    def update(self, gmap):
+        from semsafe_ros.safety.barrier import SafetyBarrier
+        obs = obstacles(gmap)
+        self.gmap = obs
+        self.barrier = SafetyBarrier(obs, self.bp)
+        if self._in_grid is not None:
+            self.grid.remove(*self._in_grid)
+        self._in_grid = (obs.means.copy(), obs.opacity.copy())
+        self.grid.add(*self._in_grid)
+
+
+def _empty_map():
+    from semsafe_ros.map import GaussianMap
+    return GaussianMap.empty()
+
+
+def _path_ahead(path: Optional[np.ndarray], xy, horizon: float, z: float) -> Optional[np.ndarray]:
+    """The next ``horizon`` metres of the path from its point closest to xy, as (K, 3) at z."""
+    if path is None or len(path) == 0:
+        return None
+    P = np.asarray(path, float)[:, :2]
+    k = int(np.argmin(np.linalg.norm(P - xy, axis=1)))
+    P = np.vstack([np.asarray(xy, float)[None], P[k:]])
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    P = P[cum <= horizon + 1e-9]
+    return np.column_stack([P, np.full(len(P), z)])
+
+
+def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> Trial:
+    """One closed-loop run of ``method`` in scene (kind, seed)."""
+    import torch
+    from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
+    from semsafe_ros.control.closed_loop import GoalNominal
+    from semsafe_ros.control.nominal import PurePursuit
+    from semsafe_ros.control.planner import ReplanningPlanner
+    from semsafe_ros.control.rows import RowGains
+    from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
+    from semsafe_ros.perception.caap import CaapField, CaapParams, normalised_uncertainty
+    from semsafe_ros.perception.pose import CameraMount as PerceptionMount
+    from semsafe_ros.render.camera import PinholeCamera
+    from semsafe_ros.sim.scenes import make_scene
+    from semsafe_ros.sim.sensors import CameraIntrinsics, CameraMount, DepthNoise
+    from semsafe_ros.sim.world import WorldConfig, build_world
+
+    if method not in METHODS:
+        raise ValueError(f'{NAME}: unknown method {method!r}')
+    torch.set_num_threads(1)
+    t_wall = time.perf_counter()
+    scene = make_scene(kind, seed)
+    prior, dropped = partial_prior(scene, s.prior_fraction, s.unknown_fraction, seed)
+    f = s.width * 131.25 / 160.0
+    intr = CameraIntrinsics(s.width, s.height_px, f, f, (s.width - 1) / 2, (s.height_px - 1) / 2)
+    mount = CameraMount()
+    cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=seed,
+                      noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
+                                       max_range=s.max_range))
+    world = build_world(scene, 'unicycle', height=s.height, robot_radius=s.robot_radius,
+                        config=cfg, v_max=s.v_des)
+    dyn = world.dyn
+    cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
+                                         max_depth=s.max_range, torch_threads=1))
+    fusion.load_prior(prior)
+    maps = _Maps(s, (scene.bounds[0], scene.bounds[1]))
+    maps.update(fusion.map)
+    goal = np.asarray(scene.goal, float)
+    nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid),
+                          pursuit=PurePursuit(lookahead=s.lookahead, v_des=s.v_des,
+                                              goal_tolerance=0.5 * s.goal_tolerance))
+    ctrl = CbfQpController(dyn, QpParams(dt=s.dt, lambda_delta=s.lambda_delta,
+                                         gains=RowGains(gamma_p=s.gamma_p)))
+    # The perception camera is the simulator's: same intrinsics, same mount on the base.
+    p_mount = PerceptionMount(matrix=mount.T_base_camera())
+    cam_offset = float(mount.xyz[0])
+    caap_params = CaapParams(fov=2 * math.atan2(intr.width / 2, intr.fx))
+    model_kw = perception_params_model(s.perception_model) if method == 'ours' else {}
+
+    def perceive(x, pose):
+        if method == 'caap':
+            fld = CaapField.from_map(maps.gmap, maps.unc, caap_params, camera_offset=cam_offset)
+            return fld.evaluate(pose).row()
+        path = _path_ahead(nominal.path, x[:2], s.horizon, s.height)
+        if path is None or len(maps.gmap) == 0:
+            return None
+        from semsafe_ros.perception.utility import PerceptionParams, PerceptionUtility
+        # Only what the camera can reach is handed to the renderer (the map is rebuilt
+        # every frame, so the utility is too).
+        near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) <= s.max_range + 0.5
+        if not near.any():
+            return None
+        params = PerceptionParams(info_threshold=s.info_threshold, reg=s.reg,
+                                  gradient=s.gradient, **model_kw)
+        util = PerceptionUtility(maps.gmap.subset(near), camera=cam, mount=p_mount,
+                                 params=params, min_rho_fn=maps.barrier.min_rho)
+        return util.evaluate(pose, path=path).row()
+
+    T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
+        [], [], [], [], []
+    failures, goal_t, row = 0, math.inf, None
+    sigma = normalised_uncertainty(maps.gmap, maps.unc)
+    for k in range(s.steps):
+        x = world.x
+        pose = world.pose()
+        if k % s.camera_every == 0:
+            tm = time.perf_counter()
+            fr = world.observe()
+            fusion.integrate(fr.rgb, fr.depth, cam, fr.T_world_camera)
+            maps.update(fusion.map)
+            sigma = normalised_uncertainty(maps.gmap, maps.unc)
+            MMS.append(1e3 * (time.perf_counter() - tm))
+        u_ref = nominal(x)
+        bv = maps.barrier.evaluate(dyn.position(x))
+        if method != 'safety-only' and k % s.perception_every == 0:
+            tp = time.perf_counter()
+            row = perceive(x, pose)
+            PMS.append(1e3 * (time.perf_counter() - tp))
+        r = ctrl.step(x, u_ref, bv, perception=row)
+        failures += int(not r.ok)
+        rec = world.step(r.u)
+        near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) < 1.5
+        SG.append(float(sigma[near].mean()) if near.any() else math.nan)
+        HS.append(bv.bound_low)
+        HP.append(math.nan if row is None else float(row[0]))
+        D.append(r.delta)
+        B.append('perception' in r.active)
+        U.append(r.u)
+        UR.append(u_ref)
+        T.append(rec.t)
+        P.append(world.pose())
+        CL.append(rec.contact.clearance)
+        if np.linalg.norm(world.pose()[:2] - goal[:2]) <= s.goal_tolerance:
+            goal_t = rec.t
+            break
+        back = int(round(s.stall_time / s.dt))
+        if len(P) > back and np.linalg.norm(P[-1][:2] - P[-1 - back][:2]) < 0.1:
+            break     # stalled (deadlock or no path): the goal time stays infinite
+    tr = Trial(kind, seed, method, np.array(T), np.array(P), np.array(HS), np.array(HP),
+               np.array(D), np.array(B, bool), np.array(U), np.array(UR), np.array(CL),
+               np.array(SG), math.isfinite(goal_t), goal_t, world.collided, failures,
+               nominal.planner.replans, np.array(PMS), np.array(MMS),
+               time.perf_counter() - t_wall, len(maps.gmap), dropped)
+    tr.summary = summarise_trial(tr)
+    if progress:
+        sm = tr.summary
+        progress(f'{NAME}: {kind} {seed} {method}: reached={tr.reached} '
+                 f'time={sm["goal_time"]:.1f} s speed={sm["mean_speed"]:.3f} '
+                 f'h_s={sm["mean_h_s"]:.3f} h_p={sm["mean_h_p"]:.3g} wall={tr.wall_s:.0f} s')
+    return tr
+
+
+def summarise_trial(tr: Trial) -> dict:
+    step = np.linalg.norm(np.diff(tr.pose[:, :2], axis=0), axis=1)
+    length = float(step.sum())
+    t_end = float(tr.t[-1])
+    hp = tr.h_p[np.isfinite(tr.h_p)]
+    return {
+        'kind': tr.kind, 'seed': tr.seed, 'method': tr.method, 'reached': tr.reached,
+        'goal_time': tr.goal_time, 'path_length': length,
+        'mean_speed': length / max(t_end, 1e-9),
+        'mean_h_s': float(np.mean(tr.h_s)), 'min_h_s': float(np.min(tr.h_s)),
+        'mean_h_p': float(np.mean(hp)) if len(hp) else math.nan,
+        'perception_rows': int(len(hp)),
+        'binding_fraction': float(np.mean(tr.binding)) if len(tr.binding) else 0.0,
+        'relaxed_fraction': float(np.mean(tr.delta > 1e-6)) if len(tr.delta) else 0.0,
+        'mean_sigma_near': float(np.nanmean(tr.sigma_near)) if np.isfinite(tr.sigma_near).any()
+        else math.nan,
+        'min_clearance': float(np.min(tr.clearance)), 'collided': tr.collided,
+        'qp_failures': tr.qp_failures, 'replans': tr.replans, 'steps': len(tr.h_s),
+        'perception_ms_median': float(np.median(tr.perception_ms)) if len(tr.perception_ms)
+        else math.nan,
+        'map_ms_median': float(np.median(tr.map_ms)) if len(tr.map_ms) else math.nan,
+        'wall_s': tr.wall_s, 'map_size': tr.map_size, 'unknown_objects': tr.dropped,
+    }
+
+
+# ---------------------------------------------------------------------------
+# The experiment
+# ---------------------------------------------------------------------------
+def _task(args):
+    s, kind, seed, method = args
+    return run_trial(s, kind, seed, method)
+
+
+def run(s: Settings, out_dir, progress=print) -> dict:
+    out = Output(out_dir, NAME)
+    tasks = [(s, kind, seed, m) for kind in s.kinds for seed in range(s.seed, s.seed + s.seeds)
+             for m in s.methods]
+    trials: List[Trial] = []
+    t0 = time.perf_counter()
+    if s.workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(s.workers, mp_context=mp.get_context('fork')) as ex:
+            for i, tr in enumerate(ex.map(_task, tasks)):
+                trials.append(tr)
+                _report(progress, tr, i, len(tasks), t0)
+                _partial(out, s, trials)
+    else:
+        for i, task in enumerate(tasks):
+            tr = _task(task)
+            trials.append(tr)
+            _report(progress, tr, i, len(tasks), t0)
+            _partial(out, s, trials)
+    table, results, notes = tables(s, trials)
+    _figures(out, s, trials)
+    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(s).items()}
+    return out.finish('Trajectory-relevant active perception against CAAP-style and '
+                      'safety-only (paper Fig. 2)', settings, table, results, notes)
+
+
+def _report(progress, tr: Trial, i, n, t0):
+    sm = tr.summary
+    progress(f'{NAME}: {i + 1}/{n} {tr.kind} {tr.seed} {tr.method}: reached={tr.reached} '
+             f'time={sm["goal_time"]:.1f} s speed={sm["mean_speed"]:.3f} '
+             f'h_s={sm["mean_h_s"]:.3f} h_p={sm["mean_h_p"]:.3g} '
+             f'(trial {tr.wall_s:.0f} s, total {time.perf_counter() - t0:.0f} s)')
+
+
+def _partial(out: Output, s: Settings, trials):
+    table, _, _ = tables(s, trials)
+    (out.dir / 'partial.md').write_text(f'{len(trials)} trials done\n\n' + table)
+
+
+def _median(v):
+    v = np.asarray(v, float)
+    return float(np.median(v)) if len(v) else math.nan
+
+
+def tables(s: Settings, trials: List[Trial]):
+    """(markdown table, per-trial results, notes with the targets) from the trials."""
+    results = [t.summary for t in trials]
+    rows, agg = [], {}
+    groups = [(k, [t for t in trials if t.kind == k]) for k in s.kinds] + [('all', trials)]
+    for kind, ts in groups:
+        if kind == 'all' and len(s.kinds) < 2:
+            continue
+        for m in s.methods:
+            tm = [t.summary for t in ts if t.method == m]
+            if not tm:
+                continue
+            a = {'goal_time': _median([r['goal_time'] for r in tm]),
+                 'path_length': _median([r['path_length'] for r in tm]),
+                 'mean_speed': _median([r['mean_speed'] for r in tm]),
+                 'mean_h_s': _median([r['mean_h_s'] for r in tm]),
+                 'mean_h_p': _median([r['mean_h_p'] for r in tm]) if m != 'safety-only'
+                 else math.nan,
+                 'reached': sum(r['reached'] for r in tm), 'n': len(tm),
+                 'collisions': sum(r['collided'] for r in tm),
+                 'min_clearance': float(min(r['min_clearance'] for r in tm)),
+                 'binding': _median([r['binding_fraction'] for r in tm]),
+                 'sigma': _median([r['mean_sigma_near'] for r in tm])}
+            agg[(kind, m)] = a
+            rows.append([kind, m, a['goal_time'], a['path_length'], a['mean_speed'], a['mean_h_s'],
+                         a['mean_h_p'], f'{a["reached"]}/{a["n"]}', a['collisions'],
+                         a['min_clearance'], a['binding'], a['sigma']])
+    table = markdown_table(['scenes', 'method', 'goal time [s]', 'path length [m]',
+                            'mean speed [m/s]', 'mean h_s', 'mean h_p', 'reached', 'collisions',
+                            'min clearance [m]', 'perception binding', 'sigma near'], rows)
+    lines = [f'Medians over {s.seeds} seed(s) per scene kind (seeds {s.seed}..'
+             f'{s.seed + s.seeds - 1}); a run that does not reach the goal within '
+             f'{s.steps * s.dt:g} s counts as an infinite goal time (shown as —). '
+             'mean h_p: the held perception barrier of the method over the steps with a row '
+             '(ours: I - I_c; CAAP: <heading, n> - cos 45 deg; not comparable in scale). '
+             'perception binding: fraction of steps where the perception row is active in '
+             'the QP. sigma near: mean normalised position std (1 = prior) of the map\'s '
+             'Gaussians within 1.5 m of the robot.', '']
+    lines.append('Targets (issue 8): goal time at least 30% below safety-only and at least 10% '
+                 'below CAAP, mean h_p >= 0, on every scene kind:')
+    lines.append('')
+    for kind, _ in groups:
+        if kind == 'all' and len(s.kinds) < 2:
+            continue
+        o, c, n = (agg.get((kind, m)) for m in METHODS)
+        parts = []
+        if o and n:
+            parts.append(_target('vs safety-only', o['goal_time'], n['goal_time'], 0.30))
+        if o and c:
+            parts.append(_target('vs CAAP', o['goal_time'], c['goal_time'], 0.10))
+        if o:
+            ok = o['mean_h_p'] >= 0
+            parts.append(f'median mean h_p {o["mean_h_p"]:.3g} ({"met" if ok else "not met"})')
+        if parts:
+            lines.append(f'- {kind}: ' + '; '.join(parts))
+    notes = '\n'.join(lines) + '\n\n' + _setup_note(s)
+    return table, results, notes
+
+
+def _target(label, ours, other, need):
+    if not (math.isfinite(ours) and math.isfinite(other)) or other <= 0:
+        return f'{label}: ours {ours:.1f} s, other {other:.1f} s (not comparable: a median is ' \
+               'unreached)' if not (math.isfinite(ours) and math.isfinite(other)) else label
+    cut = 1.0 - ours / other
+    return (f'{label}: {100 * cut:.0f}% shorter ({ours:.1f} s against {other:.1f} s; target '
+            f'{100 * need:.0f}%: {"met" if cut >= need else "not met"})')
+
+
+def _setup_note(s: Settings) -> str:
+    return (f'Unicycle (v <= {s.v_des} m/s, |omega| <= 1.5 rad/s, dt = {s.dt} s), A* '
+            '(0.1 m grid, inflation r + 0.1 m) replanned as the map grows + pure pursuit, '
+            f'composite barrier (c = {1 - s.epsilon:.2f}, margin {s.margin}, r = '
+            f'{s.robot_radius} m, bound_low) + CBF-QP (piqp, lambda_delta = {s.lambda_delta}, '
+            f'gamma_s = 1, gamma_p = {s.gamma_p}). Prior: {100 * s.prior_fraction:.0f}% of the '
+            f'ground-truth splat, {100 * s.unknown_fraction:.0f}% of the non-wall objects left '
+            f'out, no information (std {s.prior_std} m); online mapping (voxel {s.voxel_size} m) '
+            f'of a {s.width}x{s.height_px} RGB-D frame every {s.camera_every} steps; perception '
+            f'row every {s.perception_every} steps (held between), mask on the next {s.horizon} '
+            f'm of the A* path, I_c = {s.info_threshold}. Ground truth from the scene meshes.')
+
+
+def _figures(out: Output, s: Settings, trials: List[Trial]):
+    from .closed_loop import draw_scene
+    from semsafe_ros.sim.scenes import make_scene
+    plt = pyplot()
+    shown = [k for k in s.kinds if any(t.kind == k for t in trials)]
+    if not shown:
+        return
+    fig, axes = plt.subplots(len(shown), len(s.methods), figsize=(4.6 * len(s.methods),
+                                                                   3.8 * len(shown)),
+                             squeeze=False)
+    for r, kind in enumerate(shown):
+        scene = make_scene(kind, s.seed)
+        for c, m in enumerate(s.methods):
+            ax = axes[r, c]
+            draw_scene(ax, scene, alpha=0.45)
+            tr = next((t for t in trials if t.kind == kind and t.seed == s.seed
+                       and t.method == m), None)
+            if tr is None:
+                ax.axis('off')
+                continue
+            p = tr.pose
+            ax.plot(p[:, 0], p[:, 1], color='tab:blue', lw=1.2, zorder=3)
+            relaxed = tr.delta > 1e-6
+            binding = tr.binding & ~relaxed
+            ax.scatter(p[1:][binding, 0], p[1:][binding, 1], s=5, color='gold', zorder=4,
+                       label='perception row binding')
+            ax.scatter(p[1:][relaxed, 0], p[1:][relaxed, 1], s=5, color='tab:red', zorder=4,
+                       label='relaxed (slack > 0)')
+            ax.plot(*scene.start[:2], 'ko', ms=4)
+            ax.plot(*scene.goal[:2], 'k*', ms=8)
+            sm = tr.summary
+            gt = f'{sm["goal_time"]:.1f} s' if math.isfinite(sm['goal_time']) else 'not reached'
+            ax.set_title(f'{kind} {s.seed}, {m}: {gt}, {sm["mean_speed"]:.2f} m/s', fontsize=8)
+            if r == 0 and c == 0:
+                ax.legend(fontsize=6, loc='upper left')
+    out.figure(fig, 'active_perception_trajectories')
+    fig, axes = plt.subplots(len(shown), 2, figsize=(10, 2.8 * len(shown)), squeeze=False)
+    for r, kind in enumerate(shown):
+        for m in s.methods:
+            tr = next((t for t in trials if t.kind == kind and t.seed == s.seed
+                       and t.method == m), None)
+            if tr is None:
+                continue
+            axes[r, 0].plot(tr.t[1:], tr.u[:, 0], lw=0.8, label=m)
+            axes[r, 1].plot(tr.t[1:], tr.h_s, lw=0.8, label=m)
+        axes[r, 0].set_ylabel(f'{kind}: v [m/s]')
+        axes[r, 1].set_ylabel('h_s')
+        axes[r, 1].axhline(0, color='k', lw=0.5)
+    axes[0, 0].legend(fontsize=7)
+    axes[-1, 0].set_xlabel('t [s]')
+    axes[-1, 1].set_xlabel('t [s]')
+    out.figure(fig, 'active_perception_signals')
+
+
+def main(trials=None, seed=0, out_dir='results/active-perception', quick=False, progress=print,
+         **kw):
+    s = Settings.quick(**kw) if quick else Settings(**kw)
+    s.seed = seed
+    if trials is not None:
+        if trials <= 0:
+            raise ValueError(f'{NAME}: trials must be positive')
+        s.seeds = int(trials)
+    return run(s, out_dir, progress)

@@ -1,0 +1,136 @@
+"""`semsafe experiment active-perception`: the partly known scene, one trial per method, the table."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from semsafe_ros.experiments import active_perception as ap
+from semsafe_ros.experiments import load
+
+
+@pytest.fixture(scope='module')
+def room():
+    from semsafe_ros.sim.scenes import make_scene
+    return make_scene('room', 0)
+
+
+def test_registered():
+    assert load('active-perception') is ap
+
+
+def test_partial_prior_is_sparse_uninformed_and_misses_objects(room):
+    from semsafe_ros.experiments.closed_loop import controller_map
+    full = controller_map(room, semantic=False)
+    prior, dropped = ap.partial_prior(room, 0.2, 0.5, seed=0)
+    assert 0.1 * len(full) < len(prior) < 0.2 * len(full)   # 20% of what the dropped left
+    assert prior.info is not None and not prior.info.any()
+    assert np.all(prior.kappa_or_ones() == 1.0)
+    floor = (np.abs(prior.means[:, 2]) < 1e-3) & (prior.normals[:, 2] > 0.9)
+    assert not floor.any()
+    assert dropped, 'seed 0 leaves some objects out'
+    gone = [o for o in room.objects if o.label in dropped]
+    hit = np.zeros(len(prior), bool)
+    for o in gone:
+        hit |= (o.footprint_contains(prior.means[:, :2], margin=-0.01)
+                & (prior.means[:, 2] < o.center[2] + 0.5 * o.size[2] - 0.01))
+    assert not hit.any()
+    # deterministic in the seed, different across seeds
+    again, _ = ap.partial_prior(room, 0.2, 0.5, seed=0)
+    assert np.array_equal(again.means, prior.means)
+    other, _ = ap.partial_prior(room, 0.2, 0.5, seed=1)
+    assert len(other) != len(prior) or not np.array_equal(other.means, prior.means)
+    # nothing unknown: every object kept
+    _, none = ap.partial_prior(room, 0.2, 0.0, seed=0)
+    assert none == []
+
+
+def test_prior_uncertainty_reaches_the_barrier(room):
+    """An uninformed prior Gaussian is c_eps * prior_std less clear than an observed one."""
+    from semsafe_ros.map import GaussianMap
+    from semsafe_ros.safety.avar import c_epsilon
+    s = ap.Settings()
+    maps = ap._Maps(s, (room.bounds[0], room.bounds[1]))
+    g = GaussianMap.from_covariances(np.array([[2.0, 2.0, 0.25]]), 1e-6 * np.eye(3)[None],
+                                     opacity=np.array([0.9]))
+    g.info = np.zeros((1, 3, 3))
+    maps.update(g)
+    h_prior = maps.barrier.evaluate([3.0, 2.0, 0.25]).min_rho
+    g.info = 1e9 * np.eye(3)[None]
+    g.invalidate()
+    maps.update(g)
+    h_seen = maps.barrier.evaluate([3.0, 2.0, 0.25]).min_rho
+    assert h_seen - h_prior == pytest.approx(c_epsilon(s.epsilon) * s.prior_std, rel=0.02)
+    # the grid holds the one obstacle (re-added, not doubled)
+    assert maps.grid.occ.sum() == 1
+
+
+def test_path_ahead_is_cut_at_the_horizon():
+    path = np.column_stack([np.linspace(0, 10, 101), np.zeros(101), np.zeros(101)])
+    ahead = ap._path_ahead(path, np.array([2.02, 0.1]), 3.0, 0.25)
+    assert ahead.shape[1] == 3 and np.all(ahead[:, 2] == 0.25)
+    assert ahead[0, 0] == pytest.approx(2.02) and ahead[-1, 0] <= 2.0 + 3.0 + 1e-9
+    assert ahead[-1, 0] > 4.8
+    assert ap._path_ahead(None, np.zeros(2), 3.0, 0.25) is None
+
+
+def _trial(kind, seed, method, goal_time, h_p=0.1):
+    n = 10
+    t = np.arange(n + 1) * 0.1
+    pose = np.column_stack([t, np.zeros(n + 1), np.full(n + 1, 0.25), np.zeros(n + 1)])
+    tr = ap.Trial(kind, seed, method, t, pose, np.full(n, 0.3),
+                  np.full(n, math.nan if method == 'safety-only' else h_p), np.zeros(n),
+                  np.zeros(n, bool), np.zeros((n, 2)), np.zeros((n, 2)), np.full(n, 0.5),
+                  np.full(n, 0.5), math.isfinite(goal_time), goal_time, False, 0, 0,
+                  np.zeros(0), np.zeros(0), 1.0, 100)
+    tr.summary = ap.summarise_trial(tr)
+    return tr
+
+
+def test_table_medians_and_targets():
+    s = ap.Settings(kinds=('room',), seeds=3)
+    trials = []
+    for seed, (o, c, n) in enumerate([(10, 12, 20), (11, 13, 16), (50, 14, math.inf)]):
+        trials += [_trial('room', seed, 'ours', o), _trial('room', seed, 'caap', c, -0.2),
+                   _trial('room', seed, 'safety-only', n)]
+    table, results, notes = ap.tables(s, trials)
+    assert len(results) == 9
+    row = next(line for line in table.splitlines() if '| ours |' in line)
+    assert '| 11 |' in row                               # median of 10, 11, 50
+    srow = next(line for line in table.splitlines() if '| safety-only |' in line)
+    assert '| 20 |' in srow                              # median of 16, 20, inf
+    assert '45% shorter (11.0 s against 20.0 s; target 30%: met)' in notes
+    assert '15% shorter (11.0 s against 13.0 s; target 10%: met)' in notes
+    assert 'median mean h_p 0.1 (met)' in notes
+
+
+def test_bad_settings():
+    with pytest.raises(ValueError):
+        ap.Settings(methods=('ours', 'magic'))
+    with pytest.raises(ValueError):
+        ap.Settings(prior_std=0.0)
+    with pytest.raises(ValueError):
+        ap.main(trials=0, quick=True, out_dir='/nonexistent-never-written')
+
+
+@pytest.mark.slow
+def test_quick_experiment_runs_all_methods(tmp_path):
+    """The CI setting end to end: three methods in the room, online mapping, real QP."""
+    out = tmp_path / 'active-perception'
+    summary = ap.main(quick=True, out_dir=str(out), progress=lambda m: None, steps=45)
+    res = json.loads((out / 'results.json').read_text())['results']
+    assert {r['method'] for r in res} == set(ap.METHODS)
+    for r in res:
+        assert not r['collided'] and r['qp_failures'] == 0
+        assert np.isfinite(r['mean_h_s']) and r['steps'] == 45
+        assert r['path_length'] > 0.5                   # it moved
+        assert r['map_size'] > 0
+    by = {r['method']: r for r in res}
+    assert by['safety-only']['perception_rows'] == 0
+    assert by['ours']['perception_rows'] > 0            # the utility gave rows
+    assert np.isfinite(by['ours']['mean_h_p'])
+    assert by['caap']['perception_rows'] > 0
+    table = (out / 'table.md').read_text()
+    assert 'goal time [s]' in table and 'caap' in table and 'Targets' in table
+    for fig in summary['figures']:
+        assert (out / fig).stat().st_size > 1000
