@@ -84,7 +84,7 @@ class Settings:
     voxel_size: float = 0.05
     max_range: float = 4.0
     # Perception.
-    perception_every: int = 6        # perception row evaluated every k-th step, held between
+    perception_every: int = 3        # perception row evaluated every k-th step, held between
     horizon: float = 3.0             # [m] of the A* path ahead in the trajectory mask
     info_threshold: float = 0.2      # I_c (ours)
     perception_model: str = 'auto'   # PerceptionParams.model: 'auto' = 'footprint' if present
