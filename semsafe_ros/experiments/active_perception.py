@@ -88,7 +88,7 @@ class Settings:
     horizon: float = 3.0             # [m] of the A* path ahead in the trajectory mask
     info_threshold: float = 0.2      # I_c (ours)
     perception_model: str = 'auto'   # PerceptionParams.model: 'auto' = 'footprint' if present
-    gradient: str = 'fd'             # PerceptionParams.gradient (exact model)
+    gradient: str = 'auto'           # PerceptionParams.gradient ('auto': the model's default)
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     seed: int = 0
@@ -361,6 +361,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                nominal.planner.replans, np.array(PMS), np.array(MMS),
                time.perf_counter() - t_wall, len(maps.gmap), dropped)
     tr.summary = summarise_trial(tr)
+    if method == 'ours':
+        tr.summary['perception_model'] = model_kw.get('model', 'exact')
     if progress:
         sm = tr.summary
         progress(f'{NAME}: {kind} {seed} {method}: reached={tr.reached} '
@@ -516,6 +518,7 @@ def _target(label, ours, other, need):
 
 
 def _setup_note(s: Settings) -> str:
+    model = perception_params_model(s.perception_model).get('model', 'exact')
     return (f'Unicycle (v <= {s.v_des} m/s, |omega| <= 1.5 rad/s, dt = {s.dt} s), A* '
             '(0.1 m grid, inflation r + 0.1 m) replanned as the map grows + pure pursuit, '
             f'composite barrier (c = {1 - s.epsilon:.2f}, margin {s.margin}, r = '
@@ -525,7 +528,9 @@ def _setup_note(s: Settings) -> str:
             f'out, no information (std {s.prior_std} m); online mapping (voxel {s.voxel_size} m) '
             f'of a {s.width}x{s.height_px} RGB-D frame every {s.camera_every} steps; perception '
             f'row every {s.perception_every} steps (held between), mask on the next {s.horizon} '
-            f'm of the A* path, I_c = {s.info_threshold}. Ground truth from the scene meshes.')
+            f'm of the A* path, I_c = {s.info_threshold}, information model {model!r} (gradient '
+            f'{s.gradient!r}). A run ends at the goal, at the time limit or when it has moved '
+            f'< 0.1 m in {s.stall_time:g} s. Ground truth from the scene meshes.')
 
 
 def _figures(out: Output, s: Settings, trials: List[Trial]):
