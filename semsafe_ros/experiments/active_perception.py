@@ -89,6 +89,10 @@ class Settings:
     info_threshold: float = 0.2      # I_c (ours)
     perception_model: str = 'auto'   # PerceptionParams.model: 'auto' = 'footprint' if present
     gradient: str = 'auto'           # PerceptionParams.gradient ('auto': the model's default)
+    # CAAP: d h_p / d(x, y) through n too (True), or n as the step's given reference
+    # direction (False: d h_p / d yaw = <e_perp, n> only). n is itself a central difference of
+    # a field with a 1/30 rad sigmoid; its derivative is mostly that sigmoid's edges.
+    caap_position_gradient: bool = False
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     seed: int = 0
@@ -293,7 +297,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     # The perception camera is the simulator's: same intrinsics, same mount on the base.
     p_mount = PerceptionMount(matrix=mount.T_base_camera())
     cam_offset = float(mount.xyz[0])
-    caap_params = CaapParams(fov=2 * math.atan2(intr.width / 2, intr.fx))
+    caap_params = CaapParams(fov=2 * math.atan2(intr.width / 2, intr.fx),
+                             position_gradient=s.caap_position_gradient)
     model_kw = perception_params_model(s.perception_model) if method == 'ours' else {}
 
     def perceive(x, pose):
