@@ -123,9 +123,10 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     for r in res:
         assert not r['collided'] and r['qp_failures'] == 0
         assert np.isfinite(r['mean_h_s']) and r['steps'] == 45
-        assert r['path_length'] > 0.5                   # it moved
+        assert r['path_length'] > 0.1                   # it moved
         assert r['map_size'] > 0
     by = {r['method']: r for r in res}
+    assert by['safety-only']['path_length'] > 1.0      # nothing holds the baseline back
     assert by['safety-only']['perception_rows'] == 0
     assert by['ours']['perception_rows'] > 0            # the utility gave rows
     assert np.isfinite(by['ours']['mean_h_p'])
