@@ -57,12 +57,7 @@ def _heldout(gmap, icl):
 
 def _loss(gmap, kfs):
     """Keyframe loss recomputed from the maps themselves (not from the refiner's stats)."""
-    from semsafe_ros.render.splat import map_tensors
-    t = map_tensors(gmap, CPU)
-    ts = (t['means'], t['quats'], t['log_scales'],
-          torch.as_tensor(gmap.opacity_logits, dtype=torch.float32),
-          torch.as_tensor(gmap.f_dc, dtype=torch.float32))
-    return rf._evaluate(ts, kfs, RefineParams())[0]
+    return rf.map_loss(gmap, kfs, RefineParams(), CPU)[0]
 
 
 def test_refinement_lowers_the_keyframe_loss(icl, refined):
@@ -88,7 +83,11 @@ def test_refined_map_stays_valid_and_bounded(icl, refined):
     assert len(g1) == len(g0)
     np.testing.assert_array_equal(g1.info, g0.info)            # H_i untouched
     np.testing.assert_allclose(np.linalg.norm(g1.quats, axis=1), 1.0, atol=1e-5)
-    assert (np.linalg.norm(g1.means - g0.means, axis=1) <= p.max_mean_step + 1e-6).all()
+    d = g1.means - g0.means
+    nrm = g0.rotations[np.arange(len(g0)), :, np.argmin(g0.log_scales, axis=1)]
+    along = np.abs(np.sum(d * nrm, axis=1))
+    assert (along <= p.max_normal_step + 2e-6).all()            # not moved along the normal
+    assert (np.linalg.norm(d, axis=1) <= p.max_mean_step + 2e-6).all()
     assert (np.abs(g1.log_scales - g0.log_scales) <= p.max_log_scale_step + 1e-5).all()
     assert (np.abs(g1.opacity_logits - g0.opacity_logits) <= p.max_logit_step + 1e-5).all()
     assert ((g1.rgb >= 0) & (g1.rgb <= 1)).all()
@@ -150,12 +149,13 @@ def test_nan_loss_step_is_rejected_and_the_rest_applied(icl, monkeypatch):
 def test_bound_step_reverts_diverged_gaussians_and_clips_steps():
     p = RefineParams()
     n = 4
+    flat = torch.log(torch.tensor([0.01, 0.01, 0.001]))   # a splat with normal z
     start = (torch.zeros(n, 3), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-             torch.full((n, 3), math.log(0.01)), torch.zeros(n), torch.zeros(n, 3))
+             flat.repeat(n, 1), torch.zeros(n), torch.zeros(n, 3))
     cur = [t.clone() for t in start]
     cur[0][0] = float('nan')                 # diverged mean
     cur[1][1] = 0.0                          # collapsed quaternion
-    cur[0][2] = torch.tensor([1.0, 0, 0])    # 1 m step: clipped to max_mean_step
+    cur[0][2] = torch.tensor([1.0, 0, 0.5])  # in-plane part clipped, normal part removed
     cur[2][3] = 10.0                         # log-scale step beyond the trust region
     cur[3][3] = -50.0                        # logit step beyond the trust region
     frozen = torch.zeros(n, dtype=torch.bool)
@@ -164,8 +164,8 @@ def test_bound_step_reverts_diverged_gaussians_and_clips_steps():
     for t, t0 in zip(cur, start):
         assert torch.isfinite(t).all()
         assert torch.equal(t[:2], t0[:2])
-    assert torch.linalg.norm(cur[0][2]).item() == pytest.approx(p.max_mean_step, rel=1e-5)
-    assert cur[2][3].max().item() == pytest.approx(math.log(0.01) + p.max_log_scale_step)
+    assert cur[0][2].tolist() == pytest.approx([p.max_mean_step, 0.0, p.max_normal_step])
+    assert cur[2][3].tolist() == pytest.approx((flat + p.max_log_scale_step).tolist())
     assert cur[3][3].item() == pytest.approx(-p.max_logit_step)
     assert bound_step(cur, start, frozen, p) == 0   # already frozen: not counted again
 
@@ -320,3 +320,19 @@ def test_mapper_node_refines_every_k_frames(icl_dir):
         assert len(mapper.refiner.window) == 2
     finally:
         g.close()
+
+
+def test_bench_refine_runs_and_reports_both_maps(icl_dir, capsys):
+    import json
+
+    from semsafe_ros.cli import main
+    rc = main(['bench', 'refine', '--data', str(icl_dir), '--frames', '30', '--iters', '2',
+               '--resolution', '80x60', '--heldout-resolution', '80x60', '--json'])
+    o = capsys.readouterr()
+    assert rc == 0, o.err
+    d = json.loads(o.out)
+    assert d['settings']['mapped'] == [0, 10, 20] and d['settings']['heldout'] == [5, 15, 25]
+    assert d['refine_calls'] == 1 and d['refine_seconds_per_call'] > 0
+    for k in ('keyframe_loss', 'heldout_depth', 'surface_accuracy'):
+        assert set(d[k]) == {'plain', 'refined'}
+    assert d['keyframe_loss']['refined']['loss'] <= d['keyframe_loss']['plain']['loss']

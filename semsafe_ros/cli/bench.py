@@ -14,6 +14,7 @@ BENCHMARKS = {
     'mapping': 'semsafe_ros.bench.mapping',
     'render': 'semsafe_ros.bench.render',
     'perception': 'semsafe_ros.bench.perception',
+    'refine': 'semsafe_ros.bench.refine',
 }
 
 

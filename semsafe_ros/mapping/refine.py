@@ -16,7 +16,8 @@ the map's renders match those keyframes:
   depth means a surface is there, so the refinement cannot lower the depth loss
   by uncovering pixels);
 - bounded steps so that the map stays valid: per call a mean moves at most
-  ``max_mean_step``, log-scales and logits at most ``max_log_scale_step`` and
+  ``max_mean_step`` within the splat's plane and ``max_normal_step`` (0 by default)
+  along its normal (the smallest axis), log-scales and logits at most ``max_log_scale_step`` and
   ``max_logit_step`` from where the call started (and never past the absolute
   bounds), colour stays in [0, 1], quaternions are renormalised. Covariances
   ``R diag(exp(2 log_s)) R^T`` are then SPD by construction. A step with a
@@ -24,6 +25,16 @@ the map's renders match those keyframes:
   parameters become non-finite (or whose quaternion collapses) is reverted to
   its start values and frozen for the rest of the call. A call whose loss over
   its keyframes ends higher than it started returns the map unchanged.
+
+Why means do not move along the normal by default: the renderer's expected depth
+composites the *centre* depths of the splats a ray crosses, front to back, which
+reads nearer than the surface on slanted, overlapping splats. Let free, the
+refinement pushes the means ~5 mm behind the surface to compensate (on ICL, 6
+frames: held-out rendered depth 5.9 -> 1.7 mm but the means' distance to the TSDF
+surface 0.65 -> 5.6 mm, all of it away from the camera). Means behind the surface
+are obstacles that read farther than they are, so the position along the normal
+stays with the fused depth statistics; ``max_normal_step`` > 0 trades that for
+render fidelity (docs/mapping.md).
 
 The position information ``H_i`` (``info``) is left untouched: it measures how
 well the *observations* constrain each mean; the refinement uses those same
@@ -82,7 +93,8 @@ class RefineParams:
     depth_weight: float = 1.0
     silhouette_weight: float = 0.1
     # Per-call step bounds (relative to the values the call started from).
-    max_mean_step: float = 0.01    # [m]
+    max_mean_step: float = 0.003   # [m] within the splat's plane
+    max_normal_step: float = 0.0   # [m] along its normal (smallest axis): see the module doc
     max_log_scale_step: float = 0.5
     max_logit_step: float = 1.0
     # Absolute bounds a step may not push a parameter past.
@@ -98,7 +110,7 @@ class RefineParams:
     _POSITIVE = ('lr_means', 'lr_log_scales', 'lr_quats', 'lr_opacity', 'lr_color',
                  'max_mean_step', 'max_log_scale_step', 'max_logit_step', 'min_scale',
                  'max_scale')
-    _NONNEG = ('color_weight', 'depth_weight', 'silhouette_weight')
+    _NONNEG = ('color_weight', 'depth_weight', 'silhouette_weight', 'max_normal_step')
 
     def __post_init__(self):
         if not isinstance(self.enabled, (bool, np.bool_)):
@@ -253,6 +265,21 @@ def _evaluate(tensors, keyframes, params):
     return tot / n, {k: v / n for k, v in terms.items()}
 
 
+def map_loss(gmap: GaussianMap, keyframes: Sequence[Keyframe],
+             params: Optional[RefineParams] = None, device=None):
+    """(mean loss, mean terms) of a map's renders over keyframes: what :func:`refine_map`
+    minimises, for comparing maps (e.g. plain vs refined)."""
+    import torch
+
+    from semsafe_ros.render.splat import default_device, map_tensors
+    device = default_device() if device is None else torch.device(device)
+    t = map_tensors(gmap, device)
+    ts = (t['means'], t['quats'], t['log_scales'],
+          torch.as_tensor(gmap.opacity_logits, dtype=torch.float32, device=device),
+          torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device))
+    return _evaluate(ts, keyframes, params or RefineParams())
+
+
 def bound_step(tensors, start, frozen, params: RefineParams) -> int:
     """Project the parameters back into the per-call trust region and the absolute bounds;
     revert Gaussians that became non-finite (or whose quaternion collapsed) and freeze them.
@@ -266,9 +293,17 @@ def bound_step(tensors, start, frozen, params: RefineParams) -> int:
                 & torch.isfinite(lo) & torch.isfinite(fdc).all(1) & (qn > 1e-6))
         new = bad & ~frozen
         frozen |= bad
+        # displacement split along the start normal (the smallest axis) and in the plane
+        from semsafe_ros.render.splat import quat_to_rotmat
+        R0 = quat_to_rotmat(q0)
+        nrm = torch.gather(R0, 2, ls0.argmin(dim=1)[:, None, None].expand(-1, 3, 1))[:, :, 0]
         d = m - m0
-        dn = d.norm(dim=1, keepdim=True)
-        m.copy_(m0 + d * (params.max_mean_step / dn.clamp_min(1e-12)).clamp(max=1.0))
+        dn = (d * nrm).sum(dim=1, keepdim=True)
+        dt = d - dn * nrm
+        dtn = dt.norm(dim=1, keepdim=True)
+        dn = dn.clamp(-params.max_normal_step, params.max_normal_step)
+        dt = dt * (params.max_mean_step / dtn.clamp_min(1e-12)).clamp(max=1.0)
+        m.copy_(m0 + dn * nrm + dt)
         q.copy_(q / qn.clamp_min(1e-12)[:, None])
         s_lo, s_hi = math.log(params.min_scale), math.log(params.max_scale)
         ls.copy_(torch.maximum(torch.minimum(ls, ls0 + params.max_log_scale_step),
