@@ -571,8 +571,10 @@ def _figures(out: Output, s: Settings, trials: List[Trial]):
             sm = tr.summary
             gt = f'{sm["goal_time"]:.1f} s' if math.isfinite(sm['goal_time']) else 'not reached'
             ax.set_title(f'{kind} {s.seed}, {m}: {gt}, {sm["mean_speed"]:.2f} m/s', fontsize=8)
-            if r == 0 and c == 0:
-                ax.legend(fontsize=6, loc='upper left')
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc='lower center', ncol=max(1, len(labels)), fontsize=7,
+               frameon=False)
+    fig.subplots_adjust(bottom=0.12 / len(shown))
     out.figure(fig, 'active_perception_trajectories')
     fig, axes = plt.subplots(len(shown), 2, figsize=(10, 2.8 * len(shown)), squeeze=False)
     for r, kind in enumerate(shown):
