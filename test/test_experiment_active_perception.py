@@ -109,6 +109,8 @@ def test_bad_settings():
         ap.Settings(methods=('ours', 'magic'))
     with pytest.raises(ValueError):
         ap.Settings(prior_std=0.0)
+    with pytest.raises(ValueError, match='scene kinds'):
+        ap.Settings(kinds=('garage',))
     with pytest.raises(ValueError):
         ap.main(trials=0, quick=True, out_dir='/nonexistent-never-written')
 

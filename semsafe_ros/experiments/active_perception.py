@@ -100,9 +100,14 @@ class Settings:
     cli: str = ''
 
     def __post_init__(self):
+        from semsafe_ros.sim.scenes import KINDS
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f'{NAME}: unknown methods {bad}; choose from {", ".join(METHODS)}')
+        bad = [k for k in self.kinds if k not in KINDS]
+        if bad or not self.kinds:
+            raise ValueError(f'{NAME}: unknown scene kinds {bad or "(none)"}; choose from '
+                             f'{", ".join(KINDS)}')
         if not (self.steps > 0 and self.dt > 0 and self.seeds > 0 and self.camera_every >= 1
                 and self.perception_every >= 1 and 0 < self.prior_fraction <= 1
                 and self.prior_std > 0 and 0 <= self.unknown_fraction <= 1 and self.horizon > 0):
