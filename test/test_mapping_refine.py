@@ -90,6 +90,7 @@ def test_refined_map_stays_valid_and_bounded(icl, refined):
     assert (np.linalg.norm(d, axis=1) <= p.max_mean_step + 2e-6).all()
     assert (np.abs(g1.log_scales - g0.log_scales) <= p.max_log_scale_step + 1e-5).all()
     assert (np.abs(g1.opacity_logits - g0.opacity_logits) <= p.max_logit_step + 1e-5).all()
+    assert (g1.opacity_logits >= np.minimum(g0.opacity_logits, p.min_logit) - 1e-5).all()
     assert ((g1.rgb >= 0) & (g1.rgb <= 1)).all()
     ev = np.linalg.eigvalsh(g1.geometric_covariance())
     assert (ev > 0).all()

@@ -26,6 +26,8 @@ def add_parser(sub):
     p.add_argument('--every', type=int, default=2, help='a call every k mapped frames')
     p.add_argument('--window', type=int, default=4, help='keyframes per call')
     p.add_argument('--resolution', default='160x120', help='refinement render size WxH')
+    p.add_argument('--max-normal-step', type=float, default=None,
+                   help='[m] per call along the splat normal (default: RefineParams, 0)')
     p.add_argument('--heldout-resolution', default='640x480',
                    help='held-out render size WxH (the metric is defined at full size)')
     p.add_argument('--threads', type=int, default=1, help='torch threads (0 = leave)')
@@ -77,8 +79,9 @@ def run(args):
     mapped = list(range(0, n, args.stride))
     held = [i + args.stride // 2 for i in mapped if i + args.stride // 2 < n]
     fp = FusionParams(information=False)  # H_i is untouched by refinement: leave it out here
+    extra = {} if args.max_normal_step is None else {'max_normal_step': args.max_normal_step}
     rp = RefineParams(enabled=True, iterations=args.iters, every=args.every, window=args.window,
-                      width=rw, height=rh, torch_threads=0)
+                      width=rw, height=rh, torch_threads=0, **extra)
     t0 = time.perf_counter()
     plain, st_plain = map_sequence(seq, cam, fp, args.stride, None, None, len(mapped))
     refined, st_ref, refiner = map_sequence_refined(seq, cam, fp, rp, args.stride, None, None,
@@ -115,6 +118,7 @@ def run(args):
     out = {'settings': {'frames': n, 'mapped': mapped, 'heldout': held, 'iterations': args.iters,
                         'every': args.every, 'window': args.window, 'resolution': f'{rw}x{rh}',
                         'heldout_resolution': f'{hw}x{hh}', 'device': str(dev),
+                        'max_normal_step': rp.max_normal_step, 'max_mean_step': rp.max_mean_step,
                         'fusion': 'FusionParams defaults, information off'},
            'machine': {**machine(), 'torch_threads': torch.get_num_threads()},
            'refine_calls': s['calls'], 'refine_accepted_calls': s['accepted_calls'],
@@ -139,7 +143,7 @@ def run(args):
           f"{m['torch_threads']} threads, device {dev}")
     print(f"frames {mapped[0]}..{mapped[-1]} every {args.stride} ({len(mapped)} mapped), "
           f"held out {len(held)} at {hw}x{hh}; refine {args.iters} iters at {rw}x{rh}, every "
-          f"{args.every} frames, window {args.window}")
+          f"{args.every} frames, window {args.window}, max normal step {rp.max_normal_step} m")
     print(f"refinement: {s['calls']} calls ({s['accepted_calls']} accepted), "
           f"{s['seconds_per_call']:.2f} s/call, {out['refine_ms_per_iteration']:.0f} ms/iteration,"
           f" ~{s['active_mean']:.0f} Gaussians in view; loss per call "

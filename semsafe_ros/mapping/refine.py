@@ -100,8 +100,10 @@ class RefineParams:
     # Absolute bounds a step may not push a parameter past.
     min_scale: float = 1e-4        # [m]
     max_scale: float = 0.2         # [m]
-    min_logit: float = -3.0        # the fusion's occupancy log-odds range
-    max_logit: float = 4.6
+    # Opacity logit range. The floor is the fusion's pruning threshold: photometric evidence
+    # alone never makes a Gaussian prunable or invisible to the barrier (free space does that).
+    min_logit: float = -1.0
+    max_logit: float = 4.6         # the fusion's log_odds_max (opacity 0.99)
     # torch intra-op threads during a call (0 = leave torch's setting): see FusionParams.
     torch_threads: int = 1
 
