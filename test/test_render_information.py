@@ -28,16 +28,18 @@ def exact_fisher(ts, cam, T, noise, bg):
     """Full 3N x 3N J^T Sigma^-1 J from torch.autograd.functional.jacobian of the render."""
     n = ts['means'].shape[0]
     rest = (ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
-    r = render(ts['means'], *rest, cam, T, background=bg)
+    r = render(ts['means'], *rest, cam, T, background=bg, t_min=0.0)
     H = torch.zeros(3 * n, 3 * n, dtype=F64)
     if noise.use_depth:
         Jd = torch.autograd.functional.jacobian(
-            lambda m: render(m, *rest, cam, T, background=bg).depth, ts['means']).reshape(-1, 3 * n)
+            lambda m: render(m, *rest, cam, T, background=bg, t_min=0.0).depth,
+            ts['means']).reshape(-1, 3 * n)
         wd = (r.alpha >= noise.depth_alpha_min).reshape(-1, 1) / noise.depth_sigma(r.depth).reshape(-1, 1)
         H += (Jd * wd).T @ (Jd * wd)
     if noise.use_color:
         Jc = torch.autograd.functional.jacobian(
-            lambda m: render(m, *rest, cam, T, background=bg).color, ts['means']).reshape(-1, 3 * n)
+            lambda m: render(m, *rest, cam, T, background=bg, t_min=0.0).color,
+            ts['means']).reshape(-1, 3 * n)
         H += Jc.T @ Jc / noise.color_sigma ** 2
     return H
 
@@ -58,7 +60,7 @@ def test_blocks_equal_exact_jacobian_diagonal(noise, seed):
     T = look_at([0.05, -0.1, 0.0], [0, 0, 2.0], up=[0, -1, 0])
     bg = torch.tensor([0.2, 0.3, 0.1], dtype=F64)
     H_exact = exact_fisher(ts, cam, T, noise, bg)
-    H = position_information(ts, cam, T, noise, background=bg)
+    H = position_information(ts, cam, T, noise, background=bg, t_min=0.0)
     ref = diag_blocks(H_exact).numpy()
     assert np.abs(ref).max() > 1.0                      # the scene is informative
     assert np.allclose(H, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
@@ -185,9 +187,11 @@ def test_mean_jacobian_is_the_exact_jacobian():
     noise = SensorNoise(depth_alpha_min=0.0)
     rest = (ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
     Jd = torch.autograd.functional.jacobian(
-        lambda m: render(m, *rest, cam, T, background=bg).depth, ts['means']).reshape(-1, 6, 3)
+        lambda m: render(m, *rest, cam, T, background=bg, t_min=0.0).depth,
+        ts['means']).reshape(-1, 6, 3)
     Jc = torch.autograd.functional.jacobian(
-        lambda m: render(m, *rest, cam, T, background=bg).color, ts['means']).reshape(-1, 3, 6, 3)
+        lambda m: render(m, *rest, cam, T, background=bg, t_min=0.0).color,
+        ts['means']).reshape(-1, 3, 6, 3)
     mj = mean_jacobian(ts, cam, T, noise, background=bg)
     dense_d = torch.zeros_like(Jd)
     dense_d[mj.pixel, mj.gaussian] = mj.depth
@@ -198,3 +202,25 @@ def test_mean_jacobian_is_the_exact_jacobian():
     # and the full sparse J^T J agrees with the dense autograd one
     H = fisher_from_jacobian(mj, 6, cam.num_pixels, noise).toarray()
     assert np.allclose(H, exact_fisher(ts, cam, T, noise, bg).numpy(), rtol=1e-9, atol=1e-6)
+
+
+def test_early_termination_changes_blocks_negligibly():
+    # six stacked opaque layers: most (pixel, Gaussian) pairs lie behind T < 1e-4. The pairs in
+    # front keep exact gradients (their sums over what lies behind still see every pair); only
+    # the terminated pairs' own terms are dropped
+    layers = [plane_map([0, 0, 2.0 + 0.1 * i], [1, 0, 0], [0, 1, 0], 1.0, 1.0, spacing=0.04,
+                        opacity=0.9, rng=np.random.default_rng(i)) for i in range(6)]
+    scene = layers[0]
+    for g in layers[1:]:
+        scene = scene.concatenate(g)
+    cam = PinholeCamera.primesense(64, 48)
+    T = look_at([0.05, 0.0, 0.0], [0, 0, 2.0], up=[0, -1, 0])
+    assert render_map(scene, cam, T).num_pairs < 0.5 * render_map(scene, cam, T, t_min=0.0).num_pairs
+    H_all = position_information(scene, cam, T, dtype=torch.float64, t_min=0.0)
+    H = position_information(scene, cam, T, dtype=torch.float64)
+    norm = np.linalg.norm(H_all, axis=(1, 2))
+    err = np.linalg.norm(H - H_all, axis=(1, 2))
+    assert np.linalg.norm(H - H_all) < 1e-6 * np.linalg.norm(H_all)
+    assert err.max() < 1e-6 * norm.max()
+    front = np.arange(len(layers[0]))
+    assert np.allclose(H[front], H_all[front], rtol=1e-9, atol=1e-9 * norm.max())

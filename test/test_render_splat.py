@@ -8,7 +8,7 @@ import torch
 from semsafe_ros.map import GaussianMap
 from semsafe_ros.render import (PinholeCamera, check_pose, look_at, map_tensors, parse_pose,
                                 pixel_contributions, render, render_map)
-from semsafe_ros.render.splat import ALPHA_MAX, ALPHA_MIN, quat_to_rotmat
+from semsafe_ros.render.splat import ALPHA_MAX, ALPHA_MIN, T_MIN, quat_to_rotmat
 from semsafe_ros.render.synthetic import plane_map, room_map
 
 F64 = torch.float64
@@ -27,8 +27,9 @@ def random_scene(n=8, seed=0, dtype=F64, z=2.0, spread=0.2, scale=(0.05, 0.2)):
     return means, quats, ls, op, col
 
 
-def dense_reference(means, quats, ls, op, col, cam, T, bg, blur=0.3):
-    """Independent dense renderer: every pixel against every Gaussian, explicit cumprod."""
+def dense_reference(means, quats, ls, op, col, cam, T, bg, blur=0.3, t_min=0.0):
+    """Independent dense renderer: every pixel against every Gaussian, explicit cumprod
+    (pairs behind transmittance t_min are not composited: 3DGS's early termination)."""
     T = torch.as_tensor(T, dtype=means.dtype)
     R, t = T[:3, :3], T[:3, 3]
     pc = (means - t) @ R
@@ -50,7 +51,7 @@ def dense_reference(means, quats, ls, op, col, cam, T, bg, blur=0.3):
     a = (op[None] * torch.exp(-0.5 * q)).clamp(max=ALPHA_MAX)
     a = torch.where(a >= ALPHA_MIN, a, torch.zeros_like(a))
     Tr = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), 1 - a[:, :-1]], 1), 1)
-    w = Tr * a
+    w = Tr * a * (Tr >= t_min)
     A = w.sum(1)
     C = w @ col + (1 - A)[:, None] * bg
     D = torch.where(A > 1e-10, (w @ z) / A.clamp_min(1e-10), torch.zeros_like(A))
@@ -127,17 +128,39 @@ def test_single_gaussian_centre_pixel_exact():
 
 
 @pytest.mark.parametrize('max_pairs', [10_000_000, 50])
-def test_matches_dense_reference(max_pairs):
+@pytest.mark.parametrize('t_min', [0.0, T_MIN, 0.05])
+def test_matches_dense_reference(max_pairs, t_min):
     cam = PinholeCamera(30, 30, 15.5, 11.5, 32, 24)
     scene = random_scene(n=20, seed=3)
     T = look_at([0.3, -0.2, 0.0], [0, 0, 2.0], up=[0, -1, 0])
     bg = torch.tensor([0.1, 0.2, 0.3], dtype=F64)
-    r = render(*scene, cam, T, background=bg, max_pairs=max_pairs)
-    C, D, A = dense_reference(*scene, cam, T, bg)
+    r = render(*scene, cam, T, background=bg, max_pairs=max_pairs, t_min=t_min)
+    C, D, A = dense_reference(*scene, cam, T, bg, t_min=t_min)
     assert r.alpha.max() > 0.5
     assert torch.allclose(r.alpha, A, atol=1e-12)
     assert torch.allclose(r.color, C, atol=1e-12)
     assert torch.allclose(r.depth, D, atol=1e-10)
+
+
+def test_early_termination_error_is_bounded_by_t_min():
+    # a stack of opaque layers: most pairs lie behind T < 1e-4, and dropping them changes
+    # each pixel's silhouette and colour by at most t_min (depth by t_min * depth range / A)
+    layers = [plane_map([0, 0, 2.0 + 0.1 * i], [1, 0, 0], [0, 1, 0], 1.0, 1.0, spacing=0.04,
+                        opacity=0.9, rng=np.random.default_rng(i)) for i in range(6)]
+    scene = layers[0]
+    for g in layers[1:]:
+        scene = scene.concatenate(g)
+    cam = PinholeCamera.primesense(64, 48)
+    T = look_at([0.05, 0.0, 0.0], [0, 0, 2.0], up=[0, -1, 0])
+    full = render_map(scene, cam, T, dtype=F64, t_min=0.0)
+    cut = render_map(scene, cam, T, dtype=F64)
+    assert cut.num_pairs < 0.7 * full.num_pairs          # termination drops many pairs here
+    assert (full.alpha - cut.alpha).max() <= T_MIN and (full.alpha >= cut.alpha).all()
+    assert (full.color - cut.color).abs().max() <= T_MIN
+    has = cut.alpha > 0.5
+    assert (full.depth - cut.depth)[has].abs().max() <= T_MIN * 0.5 / 0.5   # range 0.5 m, A > 0.5
+    with pytest.raises(ValueError, match='t_min'):
+        render_map(scene, cam, T, t_min=1.0)
 
 
 def test_occlusion_independent_of_input_order():

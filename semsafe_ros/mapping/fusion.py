@@ -485,11 +485,11 @@ class GaussianFusion:
             g.normals = np.zeros((0, 3))
             return g
         C = s['m2'] / s['w'][:, None, None]
-        evals, evecs = np.linalg.eigh(C)
         nrm = s['nsum'].copy()
         nl = np.linalg.norm(nrm, axis=1)
         weak = nl < 1e-9 * np.maximum(s['w'], 1e-12)
-        nrm[weak] = evecs[weak, :, 0]  # no image normal: flattest direction of the points
+        if weak.any():  # no image normal: flattest direction of the points (eigh is costly)
+            nrm[weak] = np.linalg.eigh(C[weak])[1][:, :, 0]
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
         t1, t2 = _orthonormal_tangents(nrm)
         # Principal axes of the points' spread within the tangent plane.

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .camera import PinholeCamera
-from .splat import (DEFAULT_MAX_PAIRS, Projected, band_pairs, gather, map_tensors, project,
+from .splat import (DEFAULT_MAX_PAIRS, T_MIN, Projected, band_pairs, gather, map_tensors, project,
                     render, row_bands, segment_cumsum, segment_sum)
 
 
@@ -85,7 +85,7 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
 
     # d alpha / d p_cam: alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p),
     # Q = (J Sigma_c J^T + b I)^-1 with J the pinhole Jacobian at p
-    dx, dy = bp.d.unbind(1)
+    dx, dy = bp.dx, bp.dy
     v0 = cn0 * dx + cn1 * dy                              # v = Q d
     v1 = cn1 * dx + cn2 * dy
     iz = 1.0 / z
@@ -127,33 +127,125 @@ def _band_gradients(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoi
     return out
 
 
-_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+# Moments of the pixel offset d = (dx, dy) that the per-pair Fisher terms need, see
+# _band_moments: m = (dx, dy, dx^2, dx dy, dy^2), and the 12 distinct entries of m m^T
+_M_HI = ('xx', 'xy', 'yy', 'xxx', 'xxy', 'xyy', 'yyy', 'xxxx', 'xxxy', 'xxyy', 'xyyy', 'yyyy')
+_M_LO = ('x', 'y', 'xx', 'xy', 'yy')
+_MMT = [[_M_HI.index(''.join(sorted(a + b))) for b in _M_LO] for a in _M_LO]   # (5, 5) -> 12
+NUM_MOMENTS = len(_M_HI) + len(_M_LO) + 1
 
 
-def _band_fisher(proj: Projected, bp, camera: PinholeCamera, noise: SensorNoise, bg, per_k):
-    """Per-pair information contributions of one band, camera frame, as the 6 unique entries
-    (P, 6) of the symmetric 3x3 (order _UPPER)."""
-    g = _band_gradients(proj, bp, camera, noise, bg, per_k)
-    pairs = []   # H_pair = sum over (a, b) of a b^T, a = weight * b (no square roots: they
-    # have infinite derivatives at 0, and the pose gradient flows through here)
+def _band_moments(bp, noise: SensorNoise, bg, cz: torch.Tensor) -> torch.Tensor:
+    """Per-pair moment terms of the live pairs of one band (NUM_MOMENTS, P_live), for the
+    caller to sum per Gaussian (``bp.live_pairs(bp.k)``).
+
+    Every per-pair gradient direction is a polynomial in the pixel offset d with per-Gaussian
+    coefficients C (5 x 3, :func:`_alpha_coefficients`): d alpha/d p = a' C^T m(d), a' = alpha
+    (0 where alpha is clamped). So each pair's information,
+    ``s_c (d alpha/dp)(d alpha/dp)^T + s_z g_D g_D^T`` with ``g_D = dD/d alpha d alpha/dp +
+    e_z w/A``, is ``C^T (alpha2 m m^T) C + (C^T beta m) e_z^T + e_z (beta m^T C) +
+    gamma e_z e_z^T``, and only the scalars alpha2, beta, gamma times monomials of d are
+    summed per pair. ``cz`` is the (4, K) colour and camera depth of each Gaussian.
+
+    The sums over what lies behind a pair run over all pairs, terminated ones included, so
+    the gradients of the live pairs are exact; only the terminated pairs' own terms (each
+    pixel's weights behind T < t_min total at most t_min) are left out.
+    """
+    starts, w = bp.starts, bp.w
+    dt = w.dtype
+    # Rows, not columns, throughout: elementwise ops on strided columns are ~10x slower.
+    # Suffix sums behind each pair (exclusive) and per-pixel totals of w, w c, w z over all
+    # pairs, from one float64 cumulative sum: suffix_i = cs[last pair of i's pixel] - cs_i
+    X = torch.cat([w[None], w[None] * torch.index_select(cz, 1, bp.k)], 0).double()   # (5, P)
+    cs = torch.cumsum(X, 1)
+    ends = torch.cat([starts[1:] - 1, starts.new_tensor([X.shape[1] - 1])])
+    cs_end = torch.index_select(cs, 1, ends)
+    tot = (cs_end - torch.index_select(cs, 1, starts) + torch.index_select(X, 1, starts)).to(dt)
+    # the rest only for the live pairs
+    k, seg, a, T, w, unclamped, dx, dy = bp.live_pairs(bp.k, bp.seg, bp.alpha, bp.T, w,
+                                                       bp.unclamped, bp.dx, bp.dy)
+    if bp.live is not None:
+        cs = torch.index_select(cs, 1, bp.live)
+    S1, Sc0, Sc1, Sc2, Sz = (torch.index_select(cs_end, 1, seg) - cs).to(dt).unbind(0)
+    c0, c1, c2, z = torch.index_select(cz, 1, k).unbind(0)
+    inv1ma = 1.0 / (1.0 - a)
+    scale = a * unclamped.to(dt)                              # d alpha / d q = -alpha / 2
+    alpha2 = torch.zeros_like(a)
+    beta = gamma = None
     if noise.use_color:
-        sc = (g['dC_da'] * g['dC_da']).sum(1) / noise.color_sigma ** 2
-        pairs.append((g['dalpha'] * sc[:, None], g['dalpha']))
+        for ch, (cc, Sc) in enumerate(((c0, Sc0), (c1, Sc1), (c2, Sc2))):
+            b = float(bg[ch])
+            dC = T * (cc - b) - (Sc - b * S1) * inv1ma        # d colour_ch / d alpha
+            alpha2 = alpha2 + dC * dC
+        alpha2 = alpha2 * (1.0 / noise.color_sigma ** 2)
     if noise.use_depth:
-        pairs.append((g['gD'] * g['depth_weight'][:, None], g['gD']))
-    cols = []
-    for i, j in _UPPER:
-        e = pairs[0][0][:, i] * pairs[0][1][:, j]
-        for a, b in pairs[1:]:
-            e = e + a[:, i] * b[:, j]
-        cols.append(e)
-    return torch.stack(cols, dim=1)
+        A, U = tot[0], tot[4]
+        ok = A >= max(noise.depth_alpha_min, 1e-10)
+        Asafe = torch.where(ok, A, torch.ones_like(A))
+        D = U / Asafe
+        sig = noise.depth_sigma(D)
+        D, iA, wt = torch.index_select(torch.stack([D, 1.0 / Asafe, ok.to(dt) / (sig * sig)], 0),
+                                       1, seg).unbind(0)
+        dD = (T * z - Sz * inv1ma - D * (T - S1 * inv1ma)) * iA   # d depth / d alpha
+        wA = w * iA                                                # d depth / d z (direct)
+        alpha2 = alpha2 + wt * dD * dD
+        beta = wt * dD * scale * wA
+        gamma = wt * wA * wA
+    alpha2 = alpha2 * scale * scale
+    xx, xy, yy = dx * dx, dx * dy, dy * dy
+    hi = torch.stack([xx, xy, yy, xx * dx, xx * dy, yy * dx, yy * dy,
+                      xx * xx, xx * xy, xx * yy, yy * xy, yy * yy], 0)
+    rows = [hi * alpha2]
+    if beta is None:
+        rows.append(torch.zeros(len(_M_LO) + 1, a.shape[0], dtype=dt, device=a.device))
+    else:
+        rows += [torch.stack([dx, dy, xx, xy, yy], 0) * beta, gamma[None]]
+    return torch.cat(rows, 0)
 
 
-def _sym(H6: torch.Tensor) -> torch.Tensor:
-    """(K, 6) unique entries (order _UPPER) -> (K, 3, 3)."""
-    a, b, c, d, e, f = H6.unbind(1)
-    return torch.stack([a, b, c, b, d, e, c, e, f], dim=1).view(-1, 3, 3)
+def _quad(a0, a1, b0, b1):
+    """Coefficients of (a . d)(b . d) on (dx^2, dx dy, dy^2)."""
+    return torch.stack([a0 * b0, a0 * b1 + a1 * b0, a1 * b1], 1)
+
+
+def _alpha_coefficients(proj: Projected, camera: PinholeCamera) -> torch.Tensor:
+    """(K, 5, 3): d alpha / d p_cam = alpha C^T m(d), m = (dx, dy, dx^2, dx dy, dy^2).
+
+    alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p), Q = (J Sigma_c J^T + b I)^-1, J
+    the pinhole Jacobian at p: -dq/dp / 2 = J^T Q d (through m2d) + the change of Q with J,
+    v^T (dJ/dp_k) Sigma_c J^T v with v = Q d, quadratic in d."""
+    fx, fy = camera.fx, camera.fy
+    x, y, z = proj.pc.unbind(1)
+    q0, q1, q2 = proj.conic.unbind(1)                       # Q = [[q0, q1], [q1, q2]]
+    iz = 1.0 / z
+    iz2 = iz * iz
+    # L = J^T Q (3 x 2): J^T v = L d
+    L = torch.stack([fx * iz * q0, fx * iz * q1,
+                     fy * iz * q1, fy * iz * q2,
+                     -(fx * x * q0 + fy * y * q1) * iz2, -(fx * x * q1 + fy * y * q2) * iz2],
+                    1).view(-1, 3, 2)
+    Gm = proj.cov_cam @ L                                   # Sigma_c J^T v = Gm d
+    g0, g1, g2 = Gm.unbind(1)                               # rows, (K, 2) each
+    u0 = _quad(q0, q1, g2[:, 0], g2[:, 1]) * (-fx * iz2)[:, None]
+    u1 = _quad(q1, q2, g2[:, 0], g2[:, 1]) * (-fy * iz2)[:, None]
+    h0 = 2 * x * iz
+    h1 = 2 * y * iz
+    u2 = (_quad(q0, q1, h0 * g2[:, 0] - g0[:, 0], h0 * g2[:, 1] - g0[:, 1]) * fx
+          + _quad(q1, q2, h1 * g2[:, 0] - g1[:, 0], h1 * g2[:, 1] - g1[:, 1]) * fy) * iz2[:, None]
+    return torch.cat([L.transpose(1, 2), torch.stack([u0, u1, u2], 2)], 1)
+
+
+def _blocks_from_moments(E: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """(K, 3, 3) camera-frame blocks from the summed moments (K, NUM_MOMENTS) and C."""
+    nh, nl = len(_M_HI), len(_M_LO)
+    M = E[:, :nh][:, torch.tensor(_MMT, device=E.device).view(-1)].view(-1, nl, nl)
+    Ct = C.transpose(1, 2)
+    H = Ct @ M @ C
+    cb = (Ct @ E[:, nh:nh + nl, None]).squeeze(2)           # (K, 3)
+    zero = torch.zeros_like(E[:, -1])
+    ez = torch.stack([zero, zero, torch.ones_like(zero)], 1)
+    cross = cb[:, :, None] * ez[:, None, :]
+    return H + cross + cross.transpose(1, 2) + E[:, -1, None, None] * (ez[:, :, None] * ez[:, None, :])
 
 
 def _per_k(proj: Projected) -> torch.Tensor:
@@ -195,7 +287,7 @@ def mean_jacobian(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         bg = _bg(background, dt, dev)
         Rt = proj.R.T
         for r0, r1 in row_bands(proj, max_pairs):
-            bp = band_pairs(proj, r0, r1)
+            bp = band_pairs(proj, r0, r1, 0.0)   # every pair: the exact reference
             if bp is None:
                 continue
             g = _band_gradients(proj, bp, camera, full, bg, per_k)
@@ -232,7 +324,7 @@ def fisher_from_jacobian(mj: MeanJacobian, n: int, num_pixels: int,
 def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
                          noise: SensorNoise = SensorNoise(), ids=None, differentiable=False,
                          device=None, dtype=torch.float32, near=0.05, far=50.0, background=None,
-                         max_pairs=DEFAULT_MAX_PAIRS, **kw):
+                         max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN, **kw):
     """Per-Gaussian Fisher blocks of the means for one RGB-D view, (N, 3, 3).
 
     ``gmap_or_tensors``: a GaussianMap, or a dict of render tensors (``map_tensors``).
@@ -248,15 +340,16 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     with ctx:
         proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
                        camera, cam_to_world, near, far, **kw)
-        per_k = _per_k(proj)
-        H6 = torch.zeros(proj.ids.shape[0], 6, dtype=dt, device=dev)
+        cz = torch.cat([proj.colors.T, proj.pc[:, 2][None]], 0)      # (4, K)
+        E = torch.zeros(NUM_MOMENTS, proj.ids.shape[0], dtype=dt, device=dev)
         if noise.use_color or noise.use_depth:
             for r0, r1 in row_bands(proj, max_pairs):
-                bp = band_pairs(proj, r0, r1)
+                bp = band_pairs(proj, r0, r1, t_min)
                 if bp is None:
                     continue
-                H6 = H6.index_add(0, bp.k, _band_fisher(proj, bp, camera, noise, bg, per_k))
-        Hk = proj.R @ _sym(H6) @ proj.R.T    # camera frame -> world: d/dmu = (d/dp_cam) R^T
+                E = E.index_add(1, bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
+        Hc = _blocks_from_moments(E.T, _alpha_coefficients(proj, camera))
+        Hk = proj.R @ Hc @ proj.R.T    # camera frame -> world: d/dmu = (d/dp_cam) R^T
         H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
         if ids is not None:
             idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())

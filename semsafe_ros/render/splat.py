@@ -14,7 +14,10 @@ camera pose:
    so that memory stays bounded; pairs with alpha < 1/255 are dropped;
 5. front-to-back compositing per pixel: ``alpha = min(0.99, o exp(-q/2))``,
    ``T_k = prod_{j<k} (1 - alpha_j)`` as a segmented cumulative sum of
-   ``log(1 - alpha)`` (float64 accumulation), weights ``w_k = T_k alpha_k``.
+   ``log(1 - alpha)`` (float64 accumulation), weights ``w_k = T_k alpha_k``;
+   early ray termination as in 3DGS: pairs behind a transmittance ``T < t_min``
+   (default ``T_MIN = 1e-4``) are marked (``BandPairs.live``) and not composited,
+   so each pixel's weights lose at most ``t_min`` in total (``t_min=0`` keeps all).
 
 Outputs: colour ``sum w c + (1 - A) bg``, silhouette ``A = sum w`` and the
 expected depth ``sum w z / A`` (0 where A = 0), plus per-Gaussian visibility
@@ -36,6 +39,9 @@ ALPHA_MIN = 1.0 / 255.0   # contributions below this are skipped (as in 3DGS)
 ALPHA_MAX = 0.99          # per-Gaussian alpha clamp (keeps log(1 - alpha) finite)
 DEFAULT_BLUR = 0.3        # low-pass dilation of the 2D covariance [px^2] (3DGS)
 DEFAULT_MAX_PAIRS = 3_000_000  # pairs composited per band (bounds memory)
+# Early ray termination (3DGS stops at 1e-4): the pairs of a pixel behind this transmittance
+# together weigh at most T_MIN, but behind opaque surfaces they are most of the pairs.
+T_MIN = 1e-4
 
 
 def default_device() -> torch.device:
@@ -225,11 +231,17 @@ class BandPairs:
     seg: torch.Tensor        # (P,) 0..S-1 segment (= pixel) id within the band
     starts: torch.Tensor     # (S,) index of each pixel's first pair
     seg_pix: torch.Tensor    # (S,) flat pixel index of each segment
-    d: torch.Tensor          # (P, 2) pixel minus projected mean
+    dx: torch.Tensor         # (P,) pixel minus projected mean, x
+    dy: torch.Tensor         # (P,) and y
     alpha: torch.Tensor      # (P,) clamped alpha
     unclamped: torch.Tensor  # (P,) bool: alpha below the clamp (has a gradient)
     T: torch.Tensor          # (P,) transmittance before this Gaussian
     w: torch.Tensor          # (P,) T * alpha
+    live: Optional[torch.Tensor] = None  # indices of the pairs with T >= t_min (None: all)
+
+    def live_pairs(self, *xs: torch.Tensor):
+        """``xs`` (per-pair tensors) restricted to the live pairs."""
+        return xs if self.live is None else tuple(gather(x, self.live) for x in xs)
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -248,19 +260,32 @@ def segment_cumsum(x: torch.Tensor, seg: torch.Tensor, starts: torch.Tensor) -> 
 
 
 def _alpha(m2c: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
-    """d and raw alpha from gathered (P, 6) rows [mean2d, conic, opacity]."""
-    mx, my, ca, cb, cc, o = m2c.unbind(1)
+    """d and raw alpha from gathered (6, P) rows [mean2d, conic, opacity] (rows, not columns:
+    elementwise ops on strided columns are ~10x slower on CPU)."""
+    mx, my, ca, cb, cc, o = m2c.unbind(0)
     dx = px.to(m2c.dtype) - mx
     dy = py.to(m2c.dtype) - my
-    q = ca * dx * dx + 2.0 * cb * dx * dy + cc * dy * dy
+    q = (ca * dx + 2.0 * cb * dy) * dx + cc * dy * dy
     return dx, dy, o * torch.exp(-0.5 * q)
 
 
-def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
+def _transmittance(l: torch.Tensor, starts: torch.Tensor, seg: torch.Tensor) -> torch.Tensor:
+    """T_k = exp(sum_{j<k} l_j) within each segment, from l = log(1 - alpha) (float64 sums)."""
+    ld = l.double()
+    excl = torch.cumsum(ld, 0) - ld
+    return torch.exp(excl - gather(gather(excl, starts), seg)).to(l.dtype)
+
+
+def band_pairs(proj: Projected, r0: int, r1: int, t_min: float = T_MIN) -> Optional[BandPairs]:
+    """Every pair of image rows [r0, r1) with alpha >= ALPHA_MIN, sorted by pixel then depth;
+    ``live`` marks those in front of transmittance ``t_min`` (early termination; the pairs
+    behind still count in the sums over what lies behind a pair, see information.py)."""
+    if not 0.0 <= t_min < 1.0:
+        raise ValueError(f't_min must be in [0, 1), got {t_min}')
     W = proj.camera.width
     box = proj.box
     dev = box.device
-    packed = torch.cat([proj.mean2d, proj.conic, proj.opacity[:, None]], dim=1)  # (K, 6)
+    packed = torch.stack([*proj.mean2d.unbind(1), *proj.conic.unbind(1), proj.opacity], 0)  # (6, K)
     with torch.no_grad():
         sel = torch.nonzero((box[:, 2] < r1) & (box[:, 3] >= r0)).squeeze(1)
         if sel.numel() == 0:
@@ -271,42 +296,50 @@ def band_pairs(proj: Projected, r0: int, r1: int) -> Optional[BandPairs]:
         cnt = bw * (bs[:, 3].clamp(max=r1 - 1) - by0 + 1)
         total = int(cnt.sum())
         rep = torch.repeat_interleave(torch.arange(sel.numel(), device=dev), cnt, output_size=total)
-        # one gather per pair of everything the pair needs from its box
-        pb = gather(torch.stack([bs[:, 0], by0, bw, sel, torch.cumsum(cnt, 0) - cnt], dim=1), rep)
+        # one gather per pair of everything the pair needs from its box (int32: half the traffic)
+        per_box = torch.stack([bs[:, 0], by0, bw, sel, torch.cumsum(cnt, 0) - cnt], 0).int()
+        x0, y0, bw, k, first_pair = torch.index_select(per_box, 1, rep).unbind(0)
         del rep
-        off = torch.arange(total, device=dev) - pb[:, 4]
-        row = torch.div(off, pb[:, 2], rounding_mode='floor')
-        px = pb[:, 0] + off - row * pb[:, 2]
-        py = pb[:, 1] + row
-        k = pb[:, 3]
-        del pb, off, row
-        dx, dy, raw = _alpha(gather(packed.detach(), k), px, py)
+        off = torch.arange(total, device=dev, dtype=torch.int32) - first_pair
+        row = torch.div(off, bw, rounding_mode='floor')
+        px = x0 + off - row * bw
+        py = y0 + row
+        del x0, y0, bw, first_pair, off
+        dx, dy, raw = _alpha(torch.index_select(packed.detach(), 1, k), px, py)
         keep = torch.nonzero(raw >= ALPHA_MIN).squeeze(1)
         if keep.numel() == 0:
             return None
         local = gather((py - r0) * W + px, keep)
-        if W <= 32767:
-            local = local.to(torch.int16 if (r1 - r0) * W <= 32767 else torch.int32)
+        if (r1 - r0) * W <= 32767:
+            local = local.to(torch.int16)
         # pairs were generated in depth order, so a stable sort by pixel keeps it per pixel
         local, order = torch.sort(local, stable=True)
         fin = gather(keep, order)
+        del keep, order
         pix = local.long() + r0 * W
         first = torch.ones_like(pix, dtype=torch.bool)
         first[1:] = pix[1:] != pix[:-1]
         seg = torch.cumsum(first, 0) - 1
         starts = torch.nonzero(first).squeeze(1)
         seg_pix = gather(pix, starts)
-        k = gather(k, fin)
+        raw = gather(raw, fin)
+        T = _transmittance(torch.log1p(-raw.clamp(max=ALPHA_MAX)), starts, seg)
+        live = None
+        if t_min > 0:  # T falls along each pixel's list: the rest of the list lies behind
+            live = torch.nonzero(T >= t_min).squeeze(1)
+            if live.numel() == T.numel():
+                live = None
+        k = gather(k, fin).long()
     if torch.is_grad_enabled() and packed.requires_grad:  # recompute on the kept pairs, in the graph
-        dx, dy, raw = _alpha(gather(packed, k), gather(px, fin), gather(py, fin))
+        dx, dy, raw = _alpha(torch.index_select(packed, 1, k), gather(px, fin), gather(py, fin))
+        unclamped = raw < ALPHA_MAX
+        alpha = raw.clamp(max=ALPHA_MAX)
+        T = _transmittance(torch.log1p(-alpha), starts, seg)
     else:
-        dx, dy, raw = gather(torch.stack([dx, dy, raw], dim=1), fin).unbind(1)
-    unclamped = raw < ALPHA_MAX
-    alpha = raw.clamp(max=ALPHA_MAX)
-    l = torch.log1p(-alpha)
-    T = torch.exp(segment_cumsum(l, seg, starts) - l)
-    return BandPairs(k, pix, seg, starts, seg_pix, torch.stack([dx, dy], dim=1), alpha, unclamped,
-                     T, T * alpha)
+        dx, dy = gather(dx, fin), gather(dy, fin)
+        unclamped = raw < ALPHA_MAX
+        alpha = raw.clamp(max=ALPHA_MAX)
+    return BandPairs(k, pix, seg, starts, seg_pix, dx, dy, alpha, unclamped, T, T * alpha, live)
 
 
 def segment_sum(x: torch.Tensor, seg: torch.Tensor, n: int) -> torch.Tensor:
@@ -319,7 +352,7 @@ def segment_sum(x: torch.Tensor, seg: torch.Tensor, n: int) -> torch.Tensor:
 # ---------------------------------------------------------------------------
 def render(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam_to_world,
            near=0.05, far=50.0, background=None, blur=DEFAULT_BLUR, return_pairs=False,
-           max_pairs=DEFAULT_MAX_PAIRS) -> RenderResult:
+           max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN) -> RenderResult:
     """Render colour, expected depth and silhouette of Gaussians seen by ``camera``.
 
     Tensors: means (N,3) world, quats (N,4) wxyz (normalised here), log_scales (N,3),
@@ -327,6 +360,7 @@ def render(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam
     ``cam_to_world`` is a 4x4 (numpy or torch; a torch pose with requires_grad gets a
     gradient). ``background`` is an RGB triple (default black). Differentiable w.r.t.
     all tensor inputs; the cull, sort and pair selection are piecewise constant.
+    ``t_min``: early-termination transmittance (each pixel's weights lose at most this).
     """
     proj = project(means, quats, log_scales, opacity, colors, camera, cam_to_world, near, far, blur)
     dtype, device = means.dtype, means.device
@@ -341,17 +375,18 @@ def render(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam
     pair_lists = []
     cz_all = torch.cat([proj.colors, proj.pc[:, 2:3]], dim=1)  # (K, 4) colour and depth
     for r0, r1 in row_bands(proj, max_pairs):
-        bp = band_pairs(proj, r0, r1)
+        bp = band_pairs(proj, r0, r1, t_min)
         if bp is None:
             continue
-        num_pairs += bp.k.shape[0]
-        A = A.index_add(0, bp.pix, bp.w)
-        cz = torch.index_select(cz_all, 0, bp.k)
-        Cw = Cw.index_add(0, bp.pix, bp.w[:, None] * cz[:, :3])
-        Uz = Uz.index_add(0, bp.pix, bp.w * cz[:, 3])
-        vis = vis.index_add(0, bp.k, bp.w)
+        k, pix, w = bp.live_pairs(bp.k, bp.pix, bp.w)
+        num_pairs += k.shape[0]
+        A = A.index_add(0, pix, w)
+        cz = torch.index_select(cz_all, 0, k)
+        Cw = Cw.index_add(0, pix, w[:, None] * cz[:, :3])
+        Uz = Uz.index_add(0, pix, w * cz[:, 3])
+        vis = vis.index_add(0, k, w)
         if return_pairs:
-            pair_lists.append((proj.ids[bp.k], bp.pix, bp.w.detach()))
+            pair_lists.append((proj.ids[k], pix, w.detach()))
     has = A > 1e-10
     depth = torch.where(has, Uz / torch.where(has, A, torch.ones_like(A)), torch.zeros_like(A))
     color = Cw + (1.0 - A)[:, None] * bg
