@@ -361,15 +361,23 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
         fdc_full = torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device)
         q_full = full['quats'] / full['quats'].norm(dim=1, keepdim=True).clamp_min(1e-12)
         base = (full['means'], q_full, full['log_scales'], lo_full, fdc_full)
+        # One pass gives both (the Gaussians left out touch no keyframe pixel, so the loss
+        # of the full map equals that of the active subset).
+        tot, terms = 0.0, {}
         with torch.no_grad():
             for kf in keyframes:
-                vis[_render(base, kf).ids] = True
+                out = _render(base, kf)
+                vis[out.ids] = True
+                t, parts = frame_loss(out, kf, params)
+                tot += float(t)
+                for k, v in parts.items():
+                    terms[k] = terms.get(k, 0.0) + float(v) / len(keyframes)
+        st.loss_before, st.terms_before = tot / len(keyframes), terms
         rows = torch.nonzero(vis).squeeze(1)
         st.active = int(rows.numel())
         if st.active == 0:
             return done('no Gaussian in view of the keyframes')
         start = tuple(t[rows].clone() for t in base)
-        st.loss_before, st.terms_before = _evaluate(start, keyframes, params)
         if not math.isfinite(st.loss_before):
             return done('loss before refinement is not finite')
         tensors = tuple(t.clone().requires_grad_(True) for t in start)

@@ -274,7 +274,7 @@ class GaussianMapperNode(Node):
     def _refine(self):
         try:
             res = self.refiner.refine_fusion(self.fusion)
-        except ValueError as e:
+        except (ValueError, RuntimeError) as e:  # bad map or frame; torch out of memory
             self.diag.count('refine_failed')
             self.log('error', 'refine', f'refinement failed: {e}')
             return
