@@ -58,9 +58,10 @@ from .splat import ALPHA_MAX, ALPHA_MIN, DEFAULT_BLUR, pose_tensor, quat_to_rotm
 
 @dataclass
 class FootprintParams:
-    depth_bin: float = 0.05       # width of the buffer's depth bins in log depth (5 %)
-    max_bins: int = 64            # at most this many bins (the width doubles until they fit)
+    depth_bin: float = 0.01       # width of the buffer's depth bins in log depth (1 %)
+    max_bins: int = 128           # at most this many bins (the width doubles until they fit)
     levels: int = 4               # pyramid levels of the buffer (cells of 1, 2, 4, 8 px)
+    point_sigma: float = 1.0      # [px] splats up to this footprint scatter exact point samples
     edge_px: float = 0.5          # extra softening [px] of the image border (visible fraction)
     blur: float = DEFAULT_BLUR    # the renderer's 2D low-pass dilation [px^2]
 
@@ -73,15 +74,6 @@ class FootprintParams:
 
 def _ndtr(x):
     return 0.5 * (1.0 + torch.erf(x * (1.0 / math.sqrt(2.0))))
-
-
-def _binomial_blur(x):
-    """[1, 2, 1] / 4 in both image axes of (C..., H, W), zero outside: averages the buffer
-    over about a pixel, so that a lookup does not depend on the sub-pixel phase of its
-    neighbours' scatter."""
-    p = torch.nn.functional.pad(x, (1, 1, 1, 1))
-    y = 0.25 * (p[..., :-2, :] + 2.0 * p[..., 1:-1, :] + p[..., 2:, :])
-    return 0.25 * (y[..., :-2] + 2.0 * y[..., 1:-1] + y[..., 2:])
 
 
 def _mean_exp(t, lo, hi):
@@ -108,7 +100,11 @@ class FootprintModel:
         with torch.no_grad():
             Rg = quat_to_rotmat(ts['quats'])
             S2 = torch.exp(2.0 * ts['log_scales'])
-            self.cov = (Rg * S2[:, None, :]) @ Rg.transpose(1, 2)    # (N, 3, 3) world
+            cov = (Rg * S2[:, None, :]) @ Rg.transpose(1, 2)    # (N, 3, 3) world
+            # its 6 unique entries (00, 01, 02, 11, 12, 22): the camera-frame covariance is
+            # then one (N, 6) @ (6, 6) product per view
+            self.cov6 = torch.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2],
+                                     cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], 1)
         self.renderable = torch.nonzero(ts['opacity'] >= ALPHA_MIN).squeeze(1)
 
     def __len__(self):
@@ -116,19 +112,25 @@ class FootprintModel:
 
     # ---- projection shared by the buffer and the target terms ------------------
     @staticmethod
-    def _project(mu, cov, R, t, cam: PinholeCamera, blur):
+    def _project(mu, cov6, R, t, cam: PinholeCamera, blur):
         """Camera-frame mean, projected centre, 2D covariance (a, b, c) and the Jacobian
         pieces (1/z, x/z, y/z)."""
         pc = (mu - t) @ R
-        n = cov.shape[0]
-        cc = (R.T @ (cov @ R).reshape(n, 3, 3)) if n else cov   # R^T Sigma R
+        # (R^T Sigma R)_kl = sum_ij R_ik R_jl Sigma_ij over the 6 unique (i, j)
+        pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+        rows = []
+        for i, j in pairs:
+            m = R[i][:, None] * R[j][None, :]
+            if i != j:
+                m = m + m.T
+            rows.append(torch.stack([m[k, l] for k, l in pairs]))
+        cc = cov6 @ torch.stack(rows)                        # (n, 6) camera frame
         x, y, z = pc.unbind(1)
         iz = 1.0 / z
         tx, ty = x * iz, y * iz
         fx, fy = cam.fx, cam.fy
         # J = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]]: rows jx = fx/z (1, 0, -tx), jy
-        s00, s01, s02 = cc[:, 0, 0], cc[:, 0, 1], cc[:, 0, 2]
-        s11, s12, s22 = cc[:, 1, 1], cc[:, 1, 2], cc[:, 2, 2]
+        s00, s01, s02, s11, s12, s22 = cc.unbind(1)
         kx, ky = fx * iz, fy * iz
         a = kx * kx * (s00 - 2 * tx * s02 + tx * tx * s22) + blur
         b = kx * ky * (s01 - tx * s12 - ty * s02 + tx * ty * s22)
@@ -141,34 +143,33 @@ class FootprintModel:
     def buffer(self, R, t, cam: PinholeCamera, near, far, background=None):
         """Composited footprint volume for one view (no gradient).
 
-        Each Gaussian scatters at the pyramid level whose cell matches its footprint (level
-        L: cells of 2^L pixels; bilinear there), so a large splat covers its area instead of
-        saturating four pixels; the levels are upsampled to pixels and summed (optical
-        depth and its moments add)."""
+        A splat whose footprint is about a pixel (sigma <= ``point_sigma``) scatters its
+        exact alpha at the 3 x 3 pixel centres around it, the renderer's own samples
+        (a smeared, mass-preserving scatter makes the occlusion much too uniform: the
+        renderer's sub-pixel splats leave holes that E[T] must see). A larger splat
+        scatters bilinearly at the pyramid level whose cell matches its footprint (level
+        L: cells of 2^L px), so it covers its area; the levels are upsampled to pixels and
+        summed (optical depth and its moments add)."""
         import torch.nn.functional as F
         p = self.params
         W, H = cam.width, cam.height
         dev = self.means.device
-        acc = torch.float64   # the volume is small; float64 keeps exp(-lambda) ratios finite
+        acc = self.means.dtype
         with torch.no_grad():
             R, t = R.detach(), t.detach()
             ids = self.renderable
             pc = (self.means[ids] - t) @ R
             z = pc[:, 2]
-            zc = z.clamp_min(near)
-            u = cam.fx * pc[:, 0] / zc + cam.cx
-            v = cam.fy * pc[:, 1] / zc + cam.cy
-            # generous in-image test on the centre; the 3-sigma footprint test follows
-            keep = (z > near) & (z < far)
-            ids, u, v = ids[keep], u[keep], v[keep]
-            _, u, v, a, b, c, iz, _, _ = self._project(self.means[ids], self.cov[ids], R, t, cam,
+            ids = ids[(z > near) & (z < far)]
+            _, u, v, a, b, c, iz, _, _ = self._project(self.means[ids], self.cov6[ids], R, t, cam,
                                                        p.blur)
             ra, rc = 3.0 * a.sqrt(), 3.0 * c.sqrt()
             keep = (u + ra > -0.5) & (u - ra < W - 0.5) & (v + rc > -0.5) & (v - rc < H - 0.5)
             ids, u, v, a, b, c, iz = (x[keep] for x in (ids, u, v, a, b, c, iz))
+            u, v, a, b, c = (x.to(acc) for x in (u, v, a, b, c))
             z = (1.0 / iz).to(acc)
             det = (a * c - b * b).clamp_min(1e-12)
-            mass = (self.opacity[ids] * (2.0 * math.pi) * det.sqrt()).to(acc)   # sum_p alpha
+            o = self.opacity[ids].to(acc)
             # bins of a fixed log-depth width on a fixed grid (so that a bin boundary does not
             # move with the pose), doubled until the depth range fits max_bins
             width = p.depth_bin
@@ -181,49 +182,71 @@ class FootprintModel:
             B = int(math.floor(hi / width) - math.floor(lo / width) + 1)
             scale = 1.0 / width
             bins = ((lz - lz0) * scale).long().clamp(0, B - 1)
-            sig = (0.5 * (a + c)).sqrt()
-            level = torch.floor(torch.log2((sig / 0.8).clamp_min(1.0))).long().clamp(
-                max=p.levels - 1)
+            level = _level(a, c, p)
             col = self.colors[ids].to(acc)
             per_g = torch.cat([z[:, None], (z * z)[:, None], col], dim=1)   # moments per tau
-            total = torch.zeros(B, 6, H, W, dtype=acc, device=dev)
-            for L in range(p.levels):
+            total = torch.zeros(B, 7, H, W, dtype=acc, device=dev)
+
+            def scatter(rows, tau, tau2, g, n):
+                feat = torch.cat([tau[:, None], tau2[:, None], tau[:, None] * per_g[g]], dim=1)
+                return torch.zeros(n, 7, dtype=acc, device=dev).index_add_(0, rows, feat)
+            # point samples of the small splats: tau2 = 2 tau there (T^2 at a pixel), added
+            # after the scatter
+            sel = torch.nonzero(level == 0).squeeze(1)
+            if sel.numel():
+                rows, alpha = _samples(u[sel], v[sel], a[sel], b[sel], c[sel], det[sel], o[sel],
+                                       torch.ones_like(u[sel]), W, H)
+                tau = -torch.log1p(-alpha.clamp(max=ALPHA_MAX))      # (n, 9)
+                rows = (bins[sel] * (H * W))[:, None] + rows
+                # per-Gaussian moments times the per-sample tau: (n, 9, 6) -> scatter
+                feat = torch.cat([torch.ones_like(per_g[sel][:, :1]), per_g[sel]], dim=1)
+                feat = (tau[:, :, None] * feat[:, None, :]).reshape(-1, 6)
+                vol0 = torch.zeros(B * H * W, 6, dtype=acc, device=dev).index_add_(
+                    0, rows.reshape(-1), feat).view(B, H, W, 6).permute(0, 3, 1, 2)
+                total[:, 0] += vol0[:, 0]
+                total[:, 1] += 2.0 * vol0[:, 0]
+                total[:, 2:] += vol0[:, 1:]
+            mass = o * (2.0 * math.pi) * det.sqrt()          # sum_p alpha
+            # sum_p alpha (2 - alpha): E[(1 - alpha)^2] = 1 - E[alpha (2 - alpha)] over a cell
+            mass_sq = 2.0 * mass - o * o * math.pi * det.sqrt()
+            for L in range(1, p.levels):
                 sel = torch.nonzero(level == L).squeeze(1)
                 if sel.numel() == 0:
                     continue
                 s = float(2 ** L)
                 WL, HL = -(-W // 2 ** L), -(-H // 2 ** L)
-                uL = (u[sel].to(acc) + 0.5) / s - 0.5
-                vL = (v[sel].to(acc) + 0.5) / s - 0.5
+                uL = (u[sel] + 0.5) / s - 0.5
+                vL = (v[sel] + 0.5) / s - 0.5
                 x0, y0 = torch.floor(uL), torch.floor(vL)
                 fu, fv = uL - x0, vL - y0
                 x0, y0 = x0.long(), y0.long()
                 mL = mass[sel] / (s * s)
+                m2L = mass_sq[sel] / (s * s)
                 base = bins[sel] * (HL * WL)
-                rows, taus = [], []
+                rows, taus, tau2s = [], [], []
                 for dx, dy, w in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
                                   (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
                     xx, yy = x0 + dx, y0 + dy
-                    ok = (xx >= 0) & (xx < WL) & (yy >= 0) & (yy < HL)
+                    ok = ((xx >= 0) & (xx < WL) & (yy >= 0) & (yy < HL)).to(acc)
                     rows.append(base + yy.clamp(0, HL - 1) * WL + xx.clamp(0, WL - 1))
-                    taus.append(-torch.log1p(-(mL * w).clamp(max=ALPHA_MAX)) * ok.to(acc))
-                rows, tau = torch.cat(rows), torch.cat(taus)
-                feat = torch.cat([tau[:, None], tau[:, None] * per_g[sel].repeat(4, 1)], dim=1)
-                volL = torch.zeros(B * HL * WL, 6, dtype=acc, device=dev).index_add_(0, rows, feat)
-                volL = volL.view(B, HL, WL, 6).permute(0, 3, 1, 2)        # (B, 6, HL, WL)
-                volL = _binomial_blur(volL)
-                if L:
-                    volL = F.interpolate(volL, size=(HL * 2 ** L, WL * 2 ** L), mode='bilinear',
-                                         align_corners=False)[:, :, :H, :W]
+                    taus.append(-torch.log1p(-(mL * w).clamp(max=ALPHA_MAX)) * ok)
+                    tau2s.append(-torch.log1p(-(m2L * w).clamp(max=ALPHA_MAX)) * ok)
+                volL = scatter(torch.cat(rows), torch.cat(taus), torch.cat(tau2s), sel.repeat(4),
+                               B * HL * WL)
+                volL = volL.view(B, HL, WL, 7).permute(0, 3, 1, 2)        # (B, 7, HL, WL)
+                volL = F.interpolate(volL, size=(HL * 2 ** L, WL * 2 ** L), mode='bilinear',
+                                     align_corners=False)[:, :, :H, :W]
                 total += volL
-            vol = total.reshape(B, 6, H * W).permute(0, 2, 1)   # (B, HW, 6): tau, tau z, tau z^2, tau c
-            tb = vol[..., 0]
+            # (B, HW, 7): tau (E[T]), tau2 (E[T^2]), tau z, tau z^2, tau c
+            vol = total.reshape(B, 7, H * W).permute(0, 2, 1)
+            tb, tb2 = vol[..., 0], vol[..., 1]
             has = tb > 1e-12
             tsafe = torch.where(has, tb, torch.ones_like(tb))
-            zm = vol[..., 1] / tsafe
-            cm = vol[..., 3:] / tsafe[..., None]
+            zm = vol[..., 2] / tsafe
+            cm = vol[..., 4:] / tsafe[..., None]
             ab = 1.0 - torch.exp(-tb)                        # bin alpha
             lam = torch.cumsum(tb, 0) - tb                   # optical depth in front of the bin
+            lam2 = torch.cumsum(tb2, 0) - tb2
             wb = torch.exp(-lam) * ab
 
             def behind(x):                                   # composite of the bins after
@@ -240,9 +263,11 @@ class FootprintModel:
             A = wb.sum(0)
             U = (wb * zm).sum(0)
             dt = self.means.dtype
-            vol = torch.cat([lam[..., None], vol, A_b[..., None], U_b[..., None], C_b],
-                            dim=-1).reshape(B * H * W, -1).to(dt)
-            pix = torch.stack([A, U], dim=1).to(dt)          # (H W, 2)
+            # one row per (bin, pixel): lam, lam2, tau, tau2, tau z, tau z^2, tau c (3),
+            # A_behind, U_behind, C_behind (3)
+            vol = torch.cat([lam[..., None], lam2[..., None], vol, A_b[..., None],
+                             U_b[..., None], C_b], dim=-1).reshape(B * H * W, -1).to(dt)
+            pix = torch.stack([A, U], dim=1).to(dt)          # (H W, 2): silhouette, sum w z
         return {'vol': vol, 'pix': pix, 'lz0': lz0, 'scale': scale, 'bins': B,
                 'rendered': int(ids.numel())}
 
@@ -269,7 +294,7 @@ class FootprintModel:
         if front.numel() == 0:
             return Hout + 0.0 * T.sum(), {'visible': 0, 'rendered': buf['rendered']}
         k = idx[front]
-        pc, u, v, a, b, c, iz, tx, ty = self._project(self.means[k], self.cov[k], R, t, camera,
+        pc, u, v, a, b, c, iz, tx, ty = self._project(self.means[k], self.cov6[k], R, t, camera,
                                                       p.blur)
         z = pc[:, 2]
         det = (a * c - b * b).clamp_min(1e-12)
@@ -284,95 +309,9 @@ class FootprintModel:
             lim_x = 1.3 * max(camera.cx + 0.5, W - 0.5 - camera.cx) / camera.fx
             lim_y = 1.3 * max(camera.cy + 0.5, H - 0.5 - camera.cy) / camera.fy
             seen = (vis > 1e-6) & (tx.abs() <= lim_x) & (ty.abs() <= lim_y)
-        # buffer lookup: bilinear in the image at the (clamped) centre, the Gaussian's own bin
-        uc = u.clamp(0.0, W - 1.0)
-        vc = v.clamp(0.0, H - 1.0)
-        x0 = torch.floor(uc.detach()).clamp(max=max(W - 2, 0))
-        y0 = torch.floor(vc.detach()).clamp(max=max(H - 2, 0))
-        # held fixed under the derivative: the buffer holds the Gaussian's own scatter, which
-        # moves with it, so differentiating the lookup position would see a spurious slope
-        fu, fv = (uc - x0).detach(), (vc - y0).detach()
-        x0, y0 = x0.long(), y0.long()
-        with torch.no_grad():
-            bins = ((torch.log(z.detach()) - buf['lz0']) * buf['scale']).long().clamp(
-                0, buf['bins'] - 1)
-        x1 = (x0 + 1).clamp(max=W - 1)
-        y1 = (y0 + 1).clamp(max=H - 1)
-        vol, pix = buf['vol'], buf['pix']
-        base = bins * (H * W)
-        look, lookp = 0.0, 0.0
-        for xx, yy, w in ((x0, y0, (1 - fu) * (1 - fv)), (x1, y0, fu * (1 - fv)),
-                          (x0, y1, (1 - fu) * fv), (x1, y1, fu * fv)):
-            cell = yy * W + xx
-            look = look + w[:, None] * vol[base + cell]
-            lookp = lookp + w[:, None] * pix[cell]
-        lam, tb, tz, tz2 = look[:, :4].unbind(1)
-        tc = look[:, 4:7]
-        A_b, U_b = look[:, 7], look[:, 8]
-        C_b = look[:, 9:12]
-        A, U = lookp.unbind(1)
-        # the Gaussian's own optical depth at its centre (its scatter at its pyramid level),
-        # taken out of its bin: the rest of the bin are its neighbours at about its depth
-        with torch.no_grad():   # a small correction of buffer values: held fixed
-            mass = o * (2.0 * math.pi) * det.sqrt()
-            sig = (0.5 * (a + c)).sqrt()
-            lev = torch.floor(torch.log2((sig / 0.8).clamp_min(1.0))).clamp(max=p.levels - 1)
-            s = torch.pow(2.0, lev)
-            uL, vL = (uc + 0.5) / s - 0.5, (vc + 0.5) / s - 0.5
-            gu, gv = uL - torch.floor(uL), vL - torch.floor(vL)
-            # own scatter (bilinear) -> binomial blur -> bilinear lookup at the centre: the
-            # weight of own cell (0 or 1) per axis is (2 - f)/4, (1 + f)/4
-            own = 0.0
-            for (wu, ku), (wv, kv) in itertools.product(
-                    ((1 - gu, (2 - gu) / 4), (gu, (1 + gu) / 4)),
-                    ((1 - gv, (2 - gv) / 4), (gv, (1 + gv) / 4))):
-                own = own + ku * kv * -torch.log1p(-(mass * wu * wv / (s * s)).clamp(max=ALPHA_MAX))
-            own = torch.minimum(own, tb)
-        to = (tb - own).clamp_min(0.0)                      # the bin without i
-        with torch.no_grad():   # the neighbours' depth and colour statistics
-            tod = to.detach()
-            has = tod > 1e-9
-            tos = torch.where(has, tod, torch.ones_like(tod))
-            zi, ci = z.detach(), self.colors[k]
-            tz, tz2, tc = tz.detach(), tz2.detach(), tc.detach()
-            zm = torch.where(has, (tz - own * zi) / tos, zi)
-            zv = torch.where(has, (tz2 - own * zi * zi) / tos - zm * zm, torch.zeros_like(zi))
-            cm = torch.where(has[:, None], (tc - own[:, None] * ci) / tos[:, None], ci)
-            zstd = torch.maximum(zv.clamp_min(0.0).sqrt(), 1e-3 * zi)
-            rz = R.detach()[:, 2]
-            ext = 2.0 * ((self.cov[k] @ rz) @ rz).clamp_min(0.0).sqrt()   # 2 std along the ray
-            sd = (zstd * zstd + 0.25 * ext * ext).sqrt()
-        # i's depth order among them: the fraction s of their optical depth in front of it is
-        # uncertain by i's own depth extent (a coplanar surface: any order, s uniform in
-        # [0, 1]; a deep volume of small splats: s = Phi), and what enters H is E[T_i^2]
-        s_lo = _ndtr((z - zm - ext) / sd)
-        s_hi = _ndtr((z - zm + ext) / sd)
-        Ti2 = torch.exp(-2.0 * lam) * _mean_exp(2.0 * to, s_lo, s_hi)
-        front_frac = 0.5 * (s_lo + s_hi)
-        # behind i: the rest of its bin, then the bins behind (background included)
-        a_in = 1.0 - torch.exp(-(1.0 - front_frac) * to)
-        C_b = a_in[:, None] * cm + (1.0 - a_in)[:, None] * C_b
-        U_b = a_in * zm + (1.0 - a_in) * U_b
-        A_b = a_in + (1.0 - a_in) * A_b
-        # noise weights
-        # depth pixels (A >= depth_alpha_min): a ramp, since A is a mean over the footprint
-        amin = max(noise.depth_alpha_min, 1e-10)
-        ok = ((A - 0.75 * amin) / (0.5 * amin)).clamp(0.0, 1.0) if amin < 1.0 else (A >= 1.0).to(dt)
-        Asafe = torch.where(ok > 0, A, torch.ones_like(A))
-        D = U / Asafe
-        sz = noise.depth_sigma(D)
-        bg = (torch.zeros(3, dtype=dt, device=dev) if background is None
-              else torch.as_tensor(background, dtype=dt, device=dev).reshape(3))
-        contrast = torch.zeros_like(z)
-        if noise.use_color:
-            contrast = contrast + ((self.colors[k] - C_b) ** 2).sum(1) / noise.color_sigma ** 2
-        direct = torch.zeros_like(z)
-        if noise.use_depth:
-            gD = (z - U_b - D * (1.0 - A_b)) / Asafe
-            contrast = contrast + ok * gD * gD / (sz * sz)
-            direct = ok / (Asafe * Asafe * sz * sz)
-        scale = mass2 * Ti2 * vis * seen.to(dt)
-
+        K_grad, K_dir = self._occlusion_factors(buf, z, u, v, a, b, c, det, o, self.colors[k],
+                                                camera, noise)
+        scale = mass2 * vis * seen.to(dt)
         # J^T Q J, Q = Sigma_2d^-1 = [[c, -b], [-b, a]] / det; J rows fx/z (1, 0, -tx), fy/z (0, 1, -ty)
         kx, ky = camera.fx * iz, camera.fy * iz
         qa, qb, qc = c / det * kx * kx, -b / det * kx * ky, a / det * ky * ky
@@ -382,15 +321,139 @@ class FootprintModel:
         h11 = qc
         h12 = -(qb * tx + qc * ty)
         h22 = qa * tx * tx + 2 * qb * tx * ty + qc * ty * ty
-        f = 0.5 * contrast * scale
+        f = 0.5 * K_grad * scale
         zero = torch.zeros_like(z)
         Hc = torch.stack([h00, h01, h02, h01, h11, h12, h02, h12, h22], dim=1).view(-1, 3, 3) \
             * f[:, None, None]
-        Hc = Hc + torch.stack([zero] * 8 + [direct * scale], dim=1).view(-1, 3, 3)
+        Hc = Hc + torch.stack([zero] * 8 + [K_dir * scale], dim=1).view(-1, 3, 3)
         if frame == 'world':
             Hc = R @ Hc @ R.T
         Hout = Hout.index_put((front,), Hc)
         return Hout, {'visible': int(seen.sum()), 'rendered': buf['rendered']}
+
+    def _occlusion_factors(self, buf, z, u, v, a, b, c, det, o, col, camera, noise):
+        """(K_grad, K_dir): the per-pixel factors of the footprint integral, averaged over the
+        Gaussian's 3 x 3 sample pixels (spaced by its footprint, weighted by where each
+        term lives: alpha^2 q for the alpha gradient, alpha^2 for the direct depth term).
+
+        K_grad = E[T^2 (|c_i - C_behind|^2 / sigma_c^2 + g_D^2 / sigma_z^2)],
+        K_dir = E[T^2 / (A^2 sigma_z^2)] on depth pixels. Held fixed under the pose
+        derivative: the buffer holds the Gaussian's own scatter, which moves with it, so
+        differentiating the lookups would see a spurious slope."""
+        p = self.params
+        W, H = camera.width, camera.height
+        dt = z.dtype
+        HW = H * W
+        with torch.no_grad():
+            zi = z.detach()
+            bins = ((torch.log(zi) - buf['lz0']) * buf['scale']).long().clamp(0, buf['bins'] - 1)
+            level = _level(a.detach(), c.detach(), p)
+            small = level == 0
+            sig = (0.5 * (a + c)).detach().sqrt()
+            step = torch.where(small, torch.ones_like(sig), torch.round(sig).clamp_min(1.0))
+            rows, alpha, d2 = _samples(u.detach(), v.detach(), a.detach(), b.detach(), c.detach(),
+                                       det.detach(), o, step, W, H, with_q=True)
+            rows, alpha, d2 = rows.reshape(-1), alpha.reshape(-1), d2.reshape(-1)
+            n = zi.numel()
+            valid = alpha > 0
+            g = torch.arange(n, device=z.device).repeat_interleave(9)
+            vr = bins[g] * HW + rows
+            V = buf['vol'][vr]                               # (9n, 14)
+            P = buf['pix'][rows]
+            lam, lam2, tb, tb2, tz, tz2 = V[:, :6].unbind(1)
+            tc = V[:, 6:9]
+            A_after, U_after, C_after = V[:, 9], V[:, 10], V[:, 11:14]
+            A, U = P.unbind(1)
+            # own optical depth at the sample: exact for a point-sampled splat, the bilinear
+            # scatter at its level (spread over its 2^L cell) for a large one
+            own = -torch.log1p(-alpha.clamp(max=ALPHA_MAX))
+            own2 = 2.0 * own
+            if not bool(small.all()):
+                big = ~small[g]
+                sL = torch.pow(2.0, level[g].to(dt))
+                mass = (o * (2.0 * math.pi) * det.detach().sqrt())[g]
+                m_sq = 2.0 * mass - (o * o * math.pi * det.detach().sqrt())[g]
+                wc = 0.25 / (sL * sL)   # a quarter of its mass per cell, on average
+                own = torch.where(big, -torch.log1p(-(mass * wc).clamp(max=ALPHA_MAX)), own)
+                own2 = torch.where(big, -torch.log1p(-(m_sq * wc).clamp(max=ALPHA_MAX)), own2)
+            own = torch.minimum(own, tb)
+            own2 = torch.minimum(own2, tb2)
+            to = (tb - own).clamp_min(0.0)                  # i's bin without i
+            to2 = (tb2 - own2).clamp_min(0.0)
+            has = to > 1e-9
+            tos = torch.where(has, to, torch.ones_like(to))
+            zg, cg = zi[g], col[g]
+            zm = torch.where(has, (tz - own * zg) / tos, zg)
+            zv = torch.where(has, (tz2 - own * zg * zg) / tos - zm * zm, torch.zeros_like(zg))
+            cm = torch.where(has[:, None], (tc - own[:, None] * cg) / tos[:, None], cg)
+            zstd = torch.maximum(zv.clamp_min(0.0).sqrt(), 1e-3 * zg)
+            ext = 2e-3 * zg   # ties (a coplanar surface) composite in any order
+            # i's depth order among its bin-mates: the fraction s of their optical depth in
+            # front of it, from their depth spread (the renderer sorts by centre depth)
+            s_lo = _ndtr((zg - zm - ext) / zstd)
+            s_hi = _ndtr((zg - zm + ext) / zstd)
+            T2 = torch.exp(-lam2) * _mean_exp(to2, s_lo, s_hi)      # E[T_i^2] at the sample
+            front_frac = 0.5 * (s_lo + s_hi)
+            # behind i: the rest of its bin, then the bins behind (background included)
+            a_in = 1.0 - torch.exp(-(1.0 - front_frac) * to)
+            C_b = a_in[:, None] * cm + (1.0 - a_in)[:, None] * C_after
+            U_b = a_in * zm + (1.0 - a_in) * U_after
+            A_b = a_in + (1.0 - a_in) * A_after
+            amin = max(noise.depth_alpha_min, 1e-10)
+            ok = (A >= amin).to(dt)
+            Asafe = torch.where(ok > 0, A, torch.ones_like(A))
+            D = U / Asafe
+            contrast = torch.zeros_like(zg)
+            direct = torch.zeros_like(zg)
+            if noise.use_color:
+                contrast = contrast + ((cg - C_b) ** 2).sum(1) / noise.color_sigma ** 2
+            if noise.use_depth:
+                gD = (zg - U_b - D * (1.0 - A_b)) / Asafe
+                sz = noise.depth_sigma(D)
+                contrast = contrast + ok * gD * gD / (sz * sz)
+                direct = ok / (Asafe * Asafe * sz * sz)
+            w_grad = alpha * alpha * d2 * valid
+            w_dir = alpha * alpha * valid
+
+            def mean(w, x):   # (9n,) -> (n,): weighted mean over each Gaussian's samples
+                w, x = w.view(n, -1), x.view(n, -1)
+                return (w * x).sum(1) / w.sum(1).clamp_min(1e-30)
+            K_grad = mean(w_grad, T2 * contrast)
+            K_dir = mean(w_dir, T2 * direct)
+        return K_grad, K_dir
+
+
+def _level(a, c, params):
+    """Pyramid level of each splat: 0 (point samples) for a footprint of about a pixel,
+    else the level whose 2^L cell matches sigma."""
+    sig = (0.5 * (a + c)).sqrt()
+    L = torch.floor(torch.log2((sig / 0.8).clamp_min(1.0))).long().clamp(1, params.levels - 1)
+    return torch.where(sig <= params.point_sigma, torch.zeros_like(L), L) if params.levels > 1 \
+        else torch.zeros_like(L)
+
+
+def _samples(u, v, a, b, c, det, o, step, W, H, with_q=False, nearest=False):
+    """The 3 x 3 pixel centres around each projected centre (spaced by ``step`` px), or with
+    ``nearest`` the 2 x 2 nearest ones: flat pixel index (n, 9 or 4), the splat's alpha
+    there (0 off the image or below 1/255) and, with ``with_q``, the Mahalanobis q there."""
+    if nearest:
+        off = torch.tensor([0.0, 1.0], dtype=u.dtype, device=u.device)
+        px = torch.floor(u)[:, None] + off.repeat(2)[None, :]
+        py = torch.floor(v)[:, None] + off.repeat_interleave(2)[None, :]
+    else:
+        off = torch.tensor([-1.0, 0.0, 1.0], dtype=u.dtype, device=u.device)
+        px = torch.round(u)[:, None] + off.repeat(3)[None, :] * step[:, None]   # (n, 9)
+        py = torch.round(v)[:, None] + off.repeat_interleave(3)[None, :] * step[:, None]
+    ex, ey = px - u[:, None], py - v[:, None]
+    q = ((c / det)[:, None] * ex * ex - 2.0 * (b / det)[:, None] * ex * ey
+         + (a / det)[:, None] * ey * ey)
+    al = o[:, None] * torch.exp(-0.5 * q)
+    inside = (px >= 0) & (px <= W - 1) & (py >= 0) & (py <= H - 1) & (al >= ALPHA_MIN)
+    rows = (py.clamp(0, H - 1) * W + px.clamp(0, W - 1)).long()
+    alpha = torch.where(inside, al, torch.zeros_like(al))
+    if with_q:
+        return rows, alpha, q
+    return rows, alpha
 
 
 def footprint_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world, noise=None,
