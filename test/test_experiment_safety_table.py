@@ -53,3 +53,43 @@ def test_overrides_and_unknown_names():
     with pytest.raises(ValueError, match='unknown experiment'):
         load('no-such-experiment')
     assert cli_main(['experiment', 'no-such-experiment']) == 1
+
+
+def _plant_trial_from(state, goal, safety_form, certify, steps=45):
+    """Trial k = 2 of the 100-trial 100k table (c = 0.90) from its step 44, the experiment's
+    own barrier, controller and ground truth."""
+    from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
+    from semsafe_ros.control.nominal import PDGoal
+    from semsafe_ros.control.rows import RowGains
+    from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
+    s = st.Settings(sizes=(100_000,), cs=(0.9,), trials=100, baseline_trials=0)
+    gmap, _, _, world, _, dyn = st._scene(s, 100_000)
+    barrier = SafetyBarrier(gmap, BarrierParams(epsilon=0.1, robot_radius=s.robot_radius,
+                                                opacity_min=s.opacity_min, margin=s.margin))
+    ctrl = CbfQpController(dyn, QpParams(gains=RowGains(k1=s.k1, k2=s.k2, lipschitz=s.lipschitz,
+                                                        standoff=s.standoff),
+                                         dt=s.dt, safety_form=safety_form))
+    query = st.RecentQueries(barrier)
+    pd = PDGoal(kp=1.0, kd=2.0, v_max=s.v_max)
+    world.reset(state)
+    statuses = []
+    for _ in range(steps):
+        x = world.x
+        r = ctrl.step(x, pd(dyn, x, goal), query(x[:3]), certify=query if certify else None)
+        statuses.append(r.status)
+        world.step(r.u)
+    return min(rec.contact.clearance for rec in world.history), statuses
+
+
+# The state 5 steps before the concave corner where the HOCBF version of trial 2 collided
+# (min ground-truth clearance -0.0133 in the full trial).
+_X44 = np.array([0.1948809478641531, 0.07836407649986055, 0.30596731590107784,
+                 -0.2789472435670739, 0.0775510043312369, 0.00811034026529678])
+_GOAL2 = np.array([-1.0550944094792594, 0.0, 0.02829200730129464])
+
+
+def test_plant_corner_collision_is_reproduced_and_fixed(plant_ply):
+    clear, statuses = _plant_trial_from(_X44, _GOAL2, 'hocbf', certify=False)
+    assert clear < 0.0 and 'infeasible' in statuses
+    clear, statuses = _plant_trial_from(_X44, _GOAL2, 'braking', certify=True)
+    assert clear >= 0.0

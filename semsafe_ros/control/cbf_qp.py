@@ -30,14 +30,15 @@ from typing import Optional
 import numpy as np
 import piqp
 
-from .dynamics import Dynamics
-from .rows import RowGains, perception_row, safety_row
+from .dynamics import DoubleIntegrator, Dynamics
+from .rows import RowGains, braking_barrier, braking_row, perception_row, safety_row
 
 SOLVED = 'solved'
 INFEASIBLE = 'infeasible'          # safety row cannot hold anywhere in the input box
 SOLVER_FAILED = 'solver_failed'    # piqp returned a status other than solved
 CHECK_FAILED = 'check_failed'      # piqp's answer violated a bound or the safety row
 NAN_INPUT = 'nan_input'            # state, reference or barrier not finite: safe stop
+UNCERTIFIED = 'uncertified'        # the answer's next sampled state leaves the braking set
 
 
 @dataclass
@@ -51,12 +52,18 @@ class QpParams:
     # box (braking when approaching, steering toward the ascent direction); 'brake' = the
     # model's hardest braking input only.
     fallback: str = 'max_row'
+    # The safety row of the double integrator: 'hocbf' (eq. 14) or 'braking' (the HOCBF with
+    # the braking-distance standoff h - L D(v) in its zeroth-order term, rows.braking_row).
+    # With 'braking' every fallback is the straight brake along -v.
+    safety_form: str = 'hocbf'
 
     def __post_init__(self):
         if not (self.lambda_delta > 0 and self.tol > 0 and self.dt > 0 and self.max_iter > 0):
             raise ValueError(f'invalid QpParams {self}')
         if self.fallback not in ('max_row', 'brake'):
             raise ValueError(f"QpParams.fallback must be 'max_row' or 'brake', got {self.fallback!r}")
+        if self.safety_form not in ('hocbf', 'braking'):
+            raise ValueError(f"QpParams.safety_form must be 'hocbf' or 'braking', got {self.safety_form!r}")
 
 
 @dataclass
@@ -130,6 +137,10 @@ class CbfQpController:
         lo, hi = dynamics.input_bounds(np.zeros(dynamics.n))
         self._xl[:m], self._xu[:m] = lo, hi
         self._solver.setup(self._P, self._c, None, None, self._G, self._hl, self._hu, self._xl, self._xu)
+        self.braking = self.params.safety_form == 'braking'
+        self._straight_brake = self.braking
+        if self.braking and not isinstance(dynamics, DoubleIntegrator):
+            raise ValueError(f"safety_form='braking' is defined for the double integrator, not {dynamics.name}")
 
     # --- fallback ---------------------------------------------------------------------------
     def _fallback(self, x, grad, status, u_ref, h_s, h_p, t0, stop=False, solve_ms=0.0, iters=0,
@@ -139,7 +150,10 @@ class CbfQpController:
             u = self.dyn.brake_input(x, ascent=ascent, dt=self.params.dt)
             lo, hi = self.dyn.input_bounds(x)
             u = np.clip(u, lo, hi)
-            if self.params.fallback == 'max_row' and a_s is not None and _finite(a_s, b_s):
+            # With the braking barrier the backup is the straight brake: its stopping path is
+            # what the braking set certifies (a box corner would bend it).
+            if (self.params.fallback == 'max_row' and not self._straight_brake
+                    and a_s is not None and _finite(a_s, b_s)):
                 # The input that comes closest to the safety row: maximise a_s . u over the box;
                 # inputs the row does not involve keep the braking value.
                 tol = 1e-9 * (1.0 + float(np.abs(a_s).max()))
@@ -152,15 +166,36 @@ class CbfQpController:
                         step_ms=(time.perf_counter() - t0) * 1e3, iterations=iters,
                         u_ref=np.asarray(u_ref, float), safety_margin=margin)
 
+    def _certified(self, x, u, certify) -> bool:
+        """Is the state one period after applying u in the braking set h - L D(v) >= 0?"""
+        if not isinstance(self.dyn, DoubleIntegrator):
+            raise ValueError(f'certify is defined for the double integrator, not {self.dyn.name}')
+        x_next = self.dyn.step(x, u, self.params.dt)
+        val = certify(self.dyn.position(x_next))
+        h_next = float(val.bound_low) if hasattr(val, 'bound_low') else float(val)
+        if h_next == math.inf:
+            return True
+        hb = braking_barrier(self.dyn, x_next, h_next, self.params.gains, self.params.dt)
+        return math.isfinite(hb) and hb >= 0.0
+
     # --- one control step -------------------------------------------------------------------
-    def step(self, x, u_ref, safety, perception=None) -> QpResult:
+    def step(self, x, u_ref, safety, perception=None, certify=None) -> QpResult:
         """Filter u_ref at state x.
 
         safety: (h_s, grad (3,), hess (3,3)) w.r.t. the position, or a BarrierValue.
         perception: None or (h_p, grad w.r.t. (x, y, z, yaw)).
+        certify: None, or a callable position (3,) -> certified lower bound of h there (a
+        float or a BarrierValue, whose ``bound_low`` is used). Given, the sampled-data check
+        runs (double integrator): the answer is sent only if the state it reaches after one
+        control period (``QpParams.dt``, the model's own integrator) is in the braking set
+        ``h - L D(v) >= 0``; otherwise the controller brakes along -v (status
+        ``uncertified``). By induction every state then either is in the set or lies on the
+        stopping path of one that is, so h >= 0 holds at every sample, whatever the
+        curvature of h, as long as |grad h| <= ``RowGains.lipschitz`` (docs/control.md).
         """
         t0 = time.perf_counter()
         m, tol = self._m, self.params.tol
+        self._straight_brake = self.braking or certify is not None
         x = np.asarray(x, dtype=float)
         u_ref = np.asarray(u_ref, dtype=float).reshape(-1)
         h, grad, hess = unpack_safety(safety)
@@ -176,6 +211,8 @@ class CbfQpController:
 
         if no_obstacle:
             a_s, b_s = np.zeros(m), -1.0
+        elif self.braking:
+            a_s, b_s = braking_row(self.dyn, x, h, grad, hess, self.params.gains, self.params.dt)
         else:
             a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
         lo, hi = self.dyn.input_bounds(x)
@@ -215,6 +252,10 @@ class CbfQpController:
         scale = 1.0 + abs(b_s) + float(np.abs(a_s).sum())
         if not (_finite(u) and margin >= -tol * scale and np.all(np.abs(z[:m] - u) <= 1e-5 * (1 + np.abs(u)))):
             return self._fallback(x, grad, CHECK_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
+                                  iters=iters, a_s=a_s, b_s=b_s)
+
+        if certify is not None and not no_obstacle and not self._certified(x, u, certify):
+            return self._fallback(x, grad, UNCERTIFIED, u_ref, h, h_p, t0, solve_ms=solve_ms,
                                   iters=iters, a_s=a_s, b_s=b_s)
 
         act_tol = 1e-5 * scale

@@ -43,15 +43,23 @@ class RowGains:
     # splat's soft-min is bumpy at the Gaussians' scale). Steady state: h >= kappa_bar |v|^2
     # / (k1 k2), a speed-dependent standoff. 0 gives the plain HOCBF of eq. 14.
     curvature_budget: float = 0.0
+    # Braking set (double integrator, see braking_barrier): h_b = h - L D(v) >= 0, D the
+    # stopping distance of a brake along -v at braking_decel * a_max plus half a control
+    # period of reaction, L a bound on |grad h| along the stopping path.
+    braking_decel: float = 1.0      # deceleration budgeted for the stop, fraction of a_max (<= 1)
+    lipschitz: float = 1.1          # bound on |grad h_s| (measured <= 1.04 on the tiled plant)
+    standoff: float = 0.04          # h the braking row keeps at rest (room to slide) [scene units]
 
     def __post_init__(self):
         for k, v in vars(self).items():
-            if k == 'curvature_budget':
+            if k in ('curvature_budget', 'standoff'):
                 ok = isinstance(v, (int, float)) and v >= 0 and math.isfinite(v)
             else:
                 ok = isinstance(v, (int, float)) and v > 0 and math.isfinite(v)
             if not ok:
-                raise ValueError(f'RowGains.{k} must be a finite {"non-negative" if k == "curvature_budget" else "positive"} number, got {v!r}')
+                raise ValueError(f'RowGains.{k} must be a finite {"non-negative" if k in ("curvature_budget", "standoff") else "positive"} number, got {v!r}')
+        if self.braking_decel > 1.0:
+            raise ValueError(f'RowGains.braking_decel is a fraction of a_max (<= 1), got {self.braking_decel}')
 
 
 def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
@@ -78,6 +86,50 @@ def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
             + gains.curvature_budget * v * v
         return a, b
     raise TypeError(f'no safety row for dynamics {type(dyn).__name__}')
+
+
+def stopping_distance(dyn: Dynamics, x, gains: RowGains, dt: float) -> float:
+    """An upper bound D(v) on the distance the double integrator travels while it brakes
+    to rest along -v with ``Dynamics.brake_input`` (sampled every dt) from state x:
+
+        D = |v|^2 / (2 a_b) + |v| dt / 2,   a_b = braking_decel a_max |v| / |v|_inf.
+
+    The brake's magnitude along -v is a_dir = a_max |v| / |v|_inf (the most the box allows
+    in that direction, >= a_max) until the last period, which is capped so as to end at
+    rest and travels (speed) dt / 2. Each full braking step lowers D by at least the
+    distance it travels, and the last one travels at most D: D(x_k) + (distance so far)
+    never grows along the stop (tested in test/test_control_braking.py).
+    """
+    if not isinstance(dyn, DoubleIntegrator):
+        raise TypeError(f'no braking set for dynamics {type(dyn).__name__}')
+    v = np.asarray(x[3:6], dtype=float)
+    sp = float(np.linalg.norm(v))
+    if sp <= 0.0:
+        return 0.0
+    a_b = gains.braking_decel * dyn.a_max * sp / float(np.abs(v).max())
+    return sp * sp / (2.0 * a_b) + 0.5 * sp * dt
+
+
+def braking_barrier(dyn: Dynamics, x, h: float, gains: RowGains, dt: float) -> float:
+    """h_b = h - L D(v): a state with h_b >= 0 can brake to rest with h >= 0 all the way
+    (h is L-Lipschitz along the straight stopping path of length <= D)."""
+    return float(h) - gains.lipschitz * stopping_distance(dyn, x, gains, dt)
+
+
+def braking_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains, dt: float):
+    """(a, b): the double integrator's HOCBF row with the braking-distance standoff,
+
+        g . u >= -(v^T H v + (k1 + k2) g . v + k1 k2 (h - L D(v))),
+
+    i.e. the exponential HOCBF of eq. 14 whose zeroth-order term reads h_b = h - L D(v)
+    instead of h. Its steady states (h_dot = h_ddot = 0, sliding along a surface) satisfy
+    h >= L D(v): they are inside the braking set that the controller's sampled-data
+    certificate (``CbfQpController.step(..., certify=...)``) admits, so the certificate only
+    steps in where the HOCBF's local model fails (concave corners, input saturation).
+    """
+    D = stopping_distance(dyn, x, gains, dt)
+    a, b = safety_row(dyn, x, h, grad, hess, gains)
+    return a, b + gains.k1 * gains.k2 * (gains.standoff + gains.lipschitz * D)
 
 
 def perception_row(dyn: Dynamics, x, h_p: float, grad_pose, gains: RowGains):

@@ -51,8 +51,14 @@ class Settings:
     baseline_sigma: float = 2.0    # the baseline's own ellipsoid level (its default)
     circle_margin: float = 0.6     # start circle radius = half the footprint + this
     margin: float = 0.1            # our soft-min conservatism log(M)/beta (the beta rule)
-    k1: float = 2.0                # HOCBF gains, both methods
+    k1: float = 2.0                # HOCBF gains (the baseline; ours with safety_form='hocbf')
     k2: float = 2.0
+    # Ours: the braking-distance barrier row and the sampled-data certificate (the fix for
+    # the HOCBF's collisions at concave corners, docs/control.md).
+    safety_form: str = 'braking'
+    certify: bool = True
+    lipschitz: float = 1.1
+    standoff: float = 0.04
     clearance_horizon: float = 0.5  # ground-truth clearances beyond this read as this
     workers: int = 1
     deadlock_speed: float = 1e-3   # a trial at rest this long is stopped (see run_trial)
@@ -81,6 +87,7 @@ class Trial:
     step_ms: List[float] = field(default_factory=list)
     path: np.ndarray = None
     fallbacks: int = 0
+    grad_max: float = float('nan')   # largest |grad h_s| met (the certificate assumes <= L)
 
 
 def circle_pairs(gmap, n: int, margin: float, seed: int):
@@ -102,14 +109,15 @@ def _scene_map(size: int, seed: int):
 
 def run_trial(method, filt, world, goal, s: Settings, pd, dyn) -> Trial:
     x_hist, dev, times, fallbacks = [world.dyn.position(world.x)], [], [], 0
-    still = 0
+    still, grad_max = 0, float('nan')
     for step in range(s.steps):
         x = world.x
         u_ref = pd(dyn, x, goal)
         t0 = time.perf_counter()
-        u, fell = filt(x, u_ref)
+        u, fell, g = filt(x, u_ref)
         times.append((time.perf_counter() - t0) * 1e3)
         fallbacks += int(fell)
+        grad_max = g if not g <= grad_max else grad_max
         dev.append(float(np.linalg.norm(u - u_ref)))
         rec = world.step(u)
         p = world.dyn.position(rec.x)
@@ -125,7 +133,26 @@ def run_trial(method, filt, world, goal, s: Settings, pd, dyn) -> Trial:
     path = np.array(x_hist)
     clear = min(r.contact.clearance for r in world.history)
     return Trial(method, 0, 0.0, 0, not world.collided, float(clear), float(np.mean(dev)),
-                 goal_progress(path, path[0], goal), times, path, fallbacks)
+                 goal_progress(path, path[0], goal), times, path, fallbacks, grad_max)
+
+
+class RecentQueries:
+    """The barrier at a position, remembering the last two queries: the certificate asks
+    for the predicted next position, which (the world integrating the same model) is
+    exactly where the next step's query lands, so each step costs one evaluation."""
+
+    def __init__(self, barrier, keep: int = 2):
+        self.barrier, self.keep, self._memo = barrier, keep, {}
+
+    def __call__(self, p):
+        key = tuple(float(v) for v in np.asarray(p, float).reshape(3))
+        val = self._memo.get(key)
+        if val is None:
+            val = self.barrier.evaluate(np.array(key))
+            if len(self._memo) >= self.keep:
+                self._memo.pop(next(iter(self._memo)))
+            self._memo[key] = val
+        return val
 
 
 _CACHE = {}
@@ -152,23 +179,26 @@ def _scene(s: Settings, size: int):
                       splat_k_sigma=s.k_sigma, collision_horizon=s.clearance_horizon, seed=s.seed)
     world = World(scene, dyn, np.r_[starts[0], np.zeros(3)], cfg, robot_radius=s.robot_radius,
                   with_camera=False)
-    gains = RowGains(k1=s.k1, k2=s.k2)
+    gains = RowGains(k1=s.k1, k2=s.k2, lipschitz=s.lipschitz,
+                     standoff=s.standoff)
     filters = {}
     for c in s.cs:
         barrier = SafetyBarrier(gmap, BarrierParams(epsilon=1.0 - c, robot_radius=s.robot_radius,
                                                     opacity_min=s.opacity_min, margin=s.margin))
-        ctrl = CbfQpController(dyn, QpParams(gains=gains, dt=s.dt))
+        ctrl = CbfQpController(dyn, QpParams(gains=gains, dt=s.dt, safety_form=s.safety_form))
+        query = RecentQueries(barrier)
 
-        def ours(x, u_ref, barrier=barrier, ctrl=ctrl):
-            r = ctrl.step(x, u_ref, barrier.evaluate(x[:3]))
-            return r.u, r.fallback_used
+        def ours(x, u_ref, query=query, ctrl=ctrl):
+            bv = query(x[:3])
+            r = ctrl.step(x, u_ref, bv, certify=query if s.certify else None)
+            return r.u, r.fallback_used, float(np.linalg.norm(bv.grad))
         filters[f'ours c={c:.2f}'] = ours
     base = PerGaussianCBF(gmap, s.robot_radius, s.opacity_min, sigma_level=s.baseline_sigma)
     bgains = BaselineGains(gamma1=s.k1, gamma2=s.k2, u_max=s.a_max)
 
     def baseline(x, u_ref):
         u, info = base.filter(x[:3], x[3:6], u_ref, bgains)
-        return np.clip(u, -s.a_max, s.a_max), info['status'] != 'solved'
+        return np.clip(u, -s.a_max, s.a_max), info['status'] != 'solved', float('nan')
     filters['per-Gaussian'] = baseline
     _CACHE.clear()   # one scene per process at a time (memory)
     _CACHE[key] = (gmap, starts, goals, world, filters, dyn)
