@@ -12,7 +12,9 @@ splat: a trajectory is safe when no robot ball ever touches a Gaussian's
 
 Methods:
 - ``ours c=...``: :class:`SafetyBarrier` (certified culled, ``bound_low``) and
-  :class:`CbfQpController` (HOCBF row, piqp), eps = 1 - c;
+  :class:`CbfQpController` (piqp), eps = 1 - c, with the braking-distance HOCBF row
+  and the sampled-data certificate (``safety_form='braking'``, ``certify``; the
+  plain HOCBF collided at concave corners, docs/control.md) unless set otherwise;
 - ``per-Gaussian``: :class:`PerGaussianCBF` (one HOCBF row per Gaussian,
   ellipsoid distances, piqp), which does not depend on c.
 
@@ -262,7 +264,13 @@ def run(s: Settings, out_dir, progress=print) -> dict:
              'Time per step = the safety filter alone (barrier + QP), median over all steps. '
              f'A trial ends at the goal, or at a deadlock (speed < {s.deadlock_speed:g} for '
              f'{s.deadlock_steps} steps; the remaining steps of the {s.steps}-step horizon count '
-             'at the deadlock\'s deviation).')
+             'at the deadlock\'s deviation). '
+             f'Ours: safety_form={s.safety_form!r}, certificate {"on" if s.certify else "off"} '
+             f'(L = {s.lipschitz:g}, standoff {s.standoff:g}; docs/control.md, braking set); '
+             'fallback steps count every non-solved step (infeasible, uncertified: the straight '
+             'brake). Largest |grad h_s| met (the certificate assumes <= L): '
+             + ', '.join(f'{r["size"] // 1000}k {r["method"]}: {r["grad_max"]:.3f}'
+                         for r in results if r['grad_max'] is not None) + '.')
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(s).items()}
     return out.finish('Safety barrier against the per-Gaussian baseline (paper Table I)',
                       settings, table, results, notes)
@@ -282,7 +290,9 @@ def _table(s: Settings, trials):
                  'min_clearance_worst': float(np.min([t.min_clearance for t in ts])),
                  'control_deviation': float(np.mean([t.deviation for t in ts])),
                  'goal_progress': float(np.mean([t.progress for t in ts])),
-                 'fallback_steps': int(sum(t.fallbacks for t in ts))}
+                 'fallback_steps': int(sum(t.fallbacks for t in ts)),
+                 'grad_max': float(np.nanmax([t.grad_max for t in ts]))
+                 if any(np.isfinite(t.grad_max) for t in ts) else None}
             results.append(r)
             rows.append([f'{size // 1000}k', name, r['trials'], f'{r["safety_rate"]:.0f}%',
                          r['step_ms_median'], r['min_clearance_mean'], r['min_clearance_worst'],
