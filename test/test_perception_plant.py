@@ -10,11 +10,11 @@ import pytest
 from semsafe_ros.perception import MaskParams, PerceptionParams, PerceptionUtility
 
 
-@pytest.fixture
-def plant_setup(plant_map):
+@pytest.fixture(params=['footprint', 'exact'])
+def plant_setup(plant_map, request):
     g = plant_map.subset(np.random.default_rng(0).permutation(len(plant_map))[:5000])
     c = 0.5 * np.add(*g.bounds())
-    params = PerceptionParams(resolution=(40, 30),
+    params = PerceptionParams(resolution=(40, 30), model=request.param,
                               mask=MaskParams(r_min=0.15, beta_1=0.0, spacing=0.1))
     u = PerceptionUtility(g, params=params)
     front = np.r_[c + [-1.2, 0.0, 0.0], 0.0]

@@ -14,6 +14,12 @@ from semsafe_ros.render.synthetic import plane_map
 RES = (40, 30)
 
 
+@pytest.fixture(params=['footprint', 'exact'])
+def model(request):
+    """The behaviour tests hold for both information models."""
+    return request.param
+
+
 def wall(center=(2.0, 0.0, 0.0), size=(3.0, 1.0), spacing=0.08, seed=0, **kw):
     """A wall facing -x (towards a camera at the origin looking along +x)."""
     return plane_map(center, (0, 1, 0), (0, 0, 1), size[0], size[1], spacing, thickness=0.005,
@@ -43,7 +49,7 @@ def test_view_set_gives_the_whole_map_result_value_and_fd_gradient():
     back = wall((2.6, 0.0, 0.0), (3.0, 1.5), seed=2)
     occluder = wall((1.0, 0.2, 0.1), (0.15, 0.15), opacity=0.5, seed=3)
     gmap = panel.concatenate(back).concatenate(occluder)
-    params = PerceptionParams(resolution=RES, dtype='float64', mask=small_mask(0.3))
+    params = PerceptionParams(resolution=RES, dtype='float64', mask=small_mask(0.3), model='exact')
     u = PerceptionUtility(gmap, params=params)
     ids = u.masked(np.array([[1.9, 0.4, 0.0]]))
     assert 0 < len(ids) < len(panel) + 10
@@ -65,9 +71,9 @@ def test_view_set_gives_the_whole_map_result_value_and_fd_gradient():
     assert len(behind) > 0
 
 
-def test_info_is_larger_facing_poorly_observed_on_path_gaussians():
+def test_info_is_larger_facing_poorly_observed_on_path_gaussians(model):
     gmap = wall()
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES))
+    u = PerceptionUtility(gmap, params=PerceptionParams(model=model, resolution=RES))
     ids = u.masked(ALONG_WALL)
     assert len(ids) == len(gmap)
     left = gmap.means[:, 1] > 0  # +y: what the robot sees when it turns left (yaw > 0)
@@ -84,12 +90,12 @@ def test_info_is_larger_facing_poorly_observed_on_path_gaussians():
     assert h_p == ahead.h_p and grad.shape == (4,)
 
 
-def test_off_path_gaussians_do_not_count():
+def test_off_path_gaussians_do_not_count(model):
     ahead = wall((2.0, 0.0, 0.0), (1.0, 1.0))
     side = plane_map((0.0, 2.0, 0.0), (1, 0, 0), (0, 0, 1), 1.0, 1.0, 0.05, thickness=0.005,
                      rng=np.random.default_rng(4))  # a wall to the left, off the path
     gmap = ahead.concatenate(side)
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES, mask=small_mask(0.3)))
+    u = PerceptionUtility(gmap, params=PerceptionParams(model=model, resolution=RES, mask=small_mask(0.3)))
     path = u.nominal_path([0, 0, 0, 0])  # straight 2 m ahead along +x: reaches the front wall
     ids = u.masked(path)
     assert len(ids) and np.all(ids < len(ahead))
@@ -102,9 +108,9 @@ def test_off_path_gaussians_do_not_count():
     assert u.evaluate([0, 0, 0, np.pi / 2], path=side_path).info > 0
 
 
-def test_info_falls_as_views_are_added_and_observe_is_the_mappers_accumulation():
+def test_info_falls_as_views_are_added_and_observe_is_the_mappers_accumulation(model):
     gmap = wall()
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES))
+    u = PerceptionUtility(gmap, params=PerceptionParams(model=model, resolution=RES))
     ids = u.masked(ALONG_WALL)
     pose = [0.0, 0.0, 0.0, 0.2]
     # observe() adds exactly what the mapper adds per frame: the whole-map information
@@ -121,7 +127,7 @@ def test_info_falls_as_views_are_added_and_observe_is_the_mappers_accumulation()
     # directions the view constrains), not the prior-dominated value of a fresh map
     # (prior: 1 cm position std, PositionUncertainty.reg).
     assert values[3] < 0.8 * values[1]
-    fresh = PerceptionUtility(wall(), params=PerceptionParams(resolution=RES))
+    fresh = PerceptionUtility(wall(), params=PerceptionParams(model=model, resolution=RES))
     assert fresh.evaluate(pose, ids=ids, gradient=False).info > 3 * values[0]
 
 
@@ -136,7 +142,7 @@ def test_autograd_gradient_matches_finite_differences_on_a_smooth_scene():
                                         rgb=rng.uniform(0.1, 0.9, (n, 3)))
     pose = np.array([0.1, -0.05, 0.03, 0.05])
     path = np.array([[2.0, 0.0, 0.0]])
-    base = dict(resolution=(80, 60), dtype='float64', mask=small_mask(1.0))
+    base = dict(resolution=(80, 60), dtype='float64', mask=small_mask(1.0), model='exact')
     auto = PerceptionUtility(gmap, params=PerceptionParams(gradient='autograd', **base))
     fd = PerceptionUtility(gmap, params=PerceptionParams(gradient='fd', fd_pixels=1e-3, **base))
     a, b = auto.evaluate(pose, path=path), fd.evaluate(pose, path=path)
@@ -150,8 +156,10 @@ def test_autograd_gradient_matches_finite_differences_on_a_smooth_scene():
 
 
 def test_smoothed_gradient_follows_the_trend_of_info():
+    # the exact model's default FD gradient (test_perception_footprint checks the footprint
+    # model's autograd gradient against it)
     gmap = wall()
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES))
+    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES, model='exact'))
     ids = u.masked(ALONG_WALL)
     yaws = np.array([-0.4, -0.3, 0.3, 0.4])
     vals = [u.evaluate([0, 0, 0, y], ids=ids) for y in yaws]
@@ -165,11 +173,11 @@ def test_smoothed_gradient_follows_the_trend_of_info():
     assert vals[0].grad_pose[3] > 0 and vals[-1].grad_pose[3] < 0
 
 
-def test_bad_input_gives_clear_errors():
+def test_bad_input_gives_clear_errors(model):
     with pytest.raises(ValueError):
         PerceptionUtility(GaussianMap.empty())
     gmap = wall(size=(0.5, 0.5))
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES))
+    u = PerceptionUtility(gmap, params=PerceptionParams(model=model, resolution=RES))
     with pytest.raises(ValueError):
         u.evaluate([0, 0, np.nan, 0])
     with pytest.raises(ValueError):
@@ -186,13 +194,13 @@ def test_bad_input_gives_clear_errors():
         PerceptionParams(resolution=(0, 10))
 
 
-def test_row_feeds_the_control_cores_perception_row():
+def test_row_feeds_the_control_cores_perception_row(model):
     # The QP's perception row takes (h_p, grad w.r.t. (x, y, z, yaw)); for a unicycle facing
     # a wall whose right half is unobserved, the row asks for a negative turn rate.
     from semsafe_ros.control import RowGains, perception_row
     from semsafe_ros.control.dynamics import Unicycle
     gmap = wall()
-    u = PerceptionUtility(gmap, params=PerceptionParams(resolution=RES, info_threshold=1e9))
+    u = PerceptionUtility(gmap, params=PerceptionParams(model=model, resolution=RES, info_threshold=1e9))
     gmap.info = np.zeros((len(gmap), 3, 3))
     gmap.info[gmap.means[:, 1] > 0] = 1e5 * np.eye(3)
     v = u.evaluate([0, 0, 0, 0], ids=u.masked(ALONG_WALL))

@@ -71,7 +71,7 @@ class PerceptionParams:
     near: float = 0.05               # [m] near plane
     far: float = 50.0                # [m] far plane
     path_length: float = 2.0         # [m] default nominal path: straight ahead along yaw
-    model: str = 'exact'             # 'footprint' (closed form, render.footprint) or 'exact'
+    model: str = 'footprint'         # 'footprint' (closed form, render.footprint) or 'exact'
                                      # (the pair renderer, render.information)
     gradient: str = 'auto'           # 'fd' (smoothed central differences), 'autograd', or
                                      # 'auto': the model's default (footprint: autograd, exact: fd)
