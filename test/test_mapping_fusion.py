@@ -200,3 +200,28 @@ def test_prior_gaussians_accumulate_information_too():
     before = tr.copy()
     f.add_view_information(CAM, T)               # a node may add views on its own timer
     assert (np.trace(f.map.info[:len(prior)], axis1=1, axis2=2) >= before).all()
+
+
+@pytest.mark.parametrize('with_prior', [False, True])
+def test_pipelined_information_equals_in_line(with_prior):
+    # the worker's H_i of a view is added, by voxel key / prior id, after the next frame's
+    # geometric update: the same map as computing it in line, also when that frame prunes
+    # Gaussians in between (a person walks away; the prior holds them in one case)
+    person = Box((2.5, 3.0, 1.0), (0.4, 0.4, 1.6), class_id=3)
+    with_p = BoxScene(room=ROOM.room, boxes=[person])
+    poses = [wall_view(2.45 + 0.05 * k) for k in range(3)]
+    frames = [(with_p, T) for T in poses] + [(ROOM, T) for T in poses * 4]
+    prior = fuse(with_p, poses[:2]).map if with_prior else None
+    maps, pruned = [], []
+    for pipelined in (False, True):
+        f = GaussianFusion(params(information=True, info_async=pipelined, pixel_stride=2))
+        if prior is not None:
+            f.load_prior(prior)
+        pruned.append(sum(f.integrate(*render_view(scene, CAM, T)[1::-1], CAM, T).pruned
+                          for scene, T in frames))
+        maps.append(f.map)
+    a, b = maps
+    assert pruned[0] == pruned[1] > 0 and len(a) == len(b)
+    np.testing.assert_array_equal(a.means, b.means)
+    assert np.trace(a.info, axis1=1, axis2=2).min() > 0
+    np.testing.assert_allclose(b.info, a.info, rtol=1e-9, atol=1e-12 * np.abs(a.info).max())

@@ -13,7 +13,11 @@ bounds the map). Per integrated frame, vectorised:
    neighbourhood) measured clearly *behind* them were seen through; their
    occupancy log-odds drop and they are pruned below ``prune_log_odds``;
 5. per-Gaussian position information ``H_i`` of this view from the shared
-   information model (:mod:`semsafe_ros.render.information`) is added.
+   information model (:mod:`semsafe_ros.render.information`) is added. By
+   default (``info_async``) a worker thread computes it on a snapshot of the
+   Gaussians in view while the caller reads and fuses the next frame (the
+   second core); it is added, by voxel key, after that frame's geometric
+   update, and :attr:`GaussianFusion.map` waits for it.
 
 A voxel seen in a single frame stays tentative (kept, not exported) until a
 second frame confirms it (``min_observations``): single sightings are the
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -78,6 +83,9 @@ class FusionParams:
     # torch threads for the information model (0 = leave torch's setting). On the 2-core
     # machine, busy with other work, 1 thread took 54 ms per view and 2 threads 1.4-2.1 s.
     torch_threads: int = 1
+    # H_i of a view computed in a worker thread while the next frame is fused (the pipeline
+    # uses the second core; the result is the same as computing it in line).
+    info_async: bool = True
 
     def __post_init__(self):
         if not self.voxel_size > 0:
@@ -104,7 +112,10 @@ class FrameStats:
     pruned: int                # Gaussians removed (free space or budget)
     gaussians: int             # map size after the frame
     seconds: float             # wall time of integrate()
-    info_seconds: float = 0.0  # of which the information model
+    info_seconds: float = 0.0  # of which the information model (with info_async: the
+    #                            snapshot of the view, waiting for the worker, adding H_i)
+    info_compute_seconds: float = 0.0  # the information model's own time for the view
+    #                                    whose H_i was added during this call
 
 
 def pack_keys(ijk: np.ndarray) -> np.ndarray:
@@ -146,7 +157,16 @@ class GaussianFusion:
         self.frames = 0
         self._map: Optional[GaussianMap] = None
         self._map_rows = np.zeros(0, np.int64)  # fused-state rows of the exported Gaussians
+        self._prior_ids = np.zeros(0, np.int64)  # stable ids of the prior rows (sorted)
         self._info_warned = False
+        self._info_job = None       # future of the view's H_i in the worker thread
+        self._executor: Optional[ThreadPoolExecutor] = None
+
+    def __getstate__(self):
+        self.finish_information()
+        state = dict(self.__dict__)
+        state['_executor'] = None
+        return state
 
     # ---- public API ------------------------------------------------------
     def __len__(self) -> int:
@@ -168,7 +188,9 @@ class GaussianFusion:
         ``info`` keeps accumulating.
         """
         gmap.validate()
+        self.finish_information()
         self.prior = gmap.copy()
+        self._prior_ids = np.arange(len(gmap), dtype=np.int64)
         if self.prior.info is None:
             self.prior.info = np.zeros((len(gmap), 3, 3))
         self._prior_keys = np.unique(voxel_keys(self.prior.means, self.params.voxel_size))
@@ -180,6 +202,7 @@ class GaussianFusion:
     @property
     def map(self) -> GaussianMap:
         """The current map as a :class:`GaussianMap` (prior layer first, then fused)."""
+        self.finish_information()
         if self._map is None:
             self._map_rows = np.nonzero(self.s['hits'] >= self.params.min_observations)[0]
             fused = self._export(self._map_rows)
@@ -210,11 +233,16 @@ class GaussianFusion:
         pruned += self._enforce_budget()
         self.frames += 1
         self._map = None
-        t_info = 0.0
+        t1 = time.perf_counter()
+        t_compute = self.finish_information()  # the previous view's H_i, after this update
         if p.information and len(self) and (self.frames - 1) % max(int(p.info_every), 1) == 0:
-            t_info = self.add_view_information(camera, T)
+            if p.info_async:
+                self._info_job = self._submit_information(camera, T)
+            else:
+                t_compute += self._add_information(*self._view_information(
+                    *self._view_snapshot(camera, T)))
         return FrameStats(self.frames, len(pts), new, updated, seen, pruned, len(self),
-                          time.perf_counter() - t0, t_info)
+                          time.perf_counter() - t0, time.perf_counter() - t1, t_compute)
 
     # ---- steps -------------------------------------------------------------
     def _depth_metres(self, depth, camera) -> np.ndarray:
@@ -381,6 +409,7 @@ class GaussianFusion:
             gone = masks[0]
             if gone.any():
                 self.prior = self.prior.subset(~gone)
+                self._prior_ids = self._prior_ids[~gone]
                 pruned += int(gone.sum())
             self.prior.invalidate()
         gone = masks[-1]
@@ -409,37 +438,46 @@ class GaussianFusion:
         return int(extra)
 
     def add_view_information(self, camera, cam_to_world) -> float:
-        """Add the information model's H_i of one view to the map; returns seconds spent.
+        """Add the information model's H_i of one view to the map now; returns seconds spent.
 
-        :meth:`integrate` calls it (every ``info_every`` views); a node that wants the
-        geometric update at frame rate can turn ``information`` off and call this from its
-        own, slower timer with the latest pose.
+        :meth:`integrate` does this (every ``info_every`` views, in a worker thread with
+        ``info_async``); a node that wants the geometric update at frame rate can turn
+        ``information`` off and call this from its own, slower timer with the latest pose.
         """
         t0 = time.perf_counter()
-        try:
-            import torch
-        except ImportError:
-            torch = None
-        n_threads = torch.get_num_threads() if torch is not None else 0
-        if torch is not None and self.params.torch_threads > 0:
-            torch.set_num_threads(int(self.params.torch_threads))
-        try:
-            self._accumulate_information(camera, np.asarray(cam_to_world, dtype=np.float64))
-        finally:
-            if torch is not None and self.params.torch_threads > 0:
-                torch.set_num_threads(n_threads)
+        self.finish_information()
+        self._add_information(*self._view_information(
+            *self._view_snapshot(camera, np.asarray(cam_to_world, dtype=np.float64))))
         return time.perf_counter() - t0
 
-    def _accumulate_information(self, camera, T):
+    def finish_information(self) -> float:
+        """Wait for the worker's H_i (if a view is pending) and add it; returns the seconds the
+        information model spent on that view (0 if none was pending)."""
+        job, self._info_job = self._info_job, None
+        return 0.0 if job is None else self._add_information(*job.result())
+
+    def _submit_information(self, camera, T):
+        snap = self._view_snapshot(camera, T)
+        if snap[0] is None:
+            return None
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix='semsafe-info')
+        return self._executor.submit(self._view_information, *snap)
+
+    def _view_snapshot(self, camera, T):
+        """What the information model needs of this view, copied (the worker reads only
+        this): the confirmed fused Gaussians and prior Gaussians that can be in view, with
+        their voxel keys / prior ids to add the result to."""
+        none = (None,) * 7
         try:
-            from semsafe_ros.render.information import SensorNoise, position_information
+            from semsafe_ros.render.information import SensorNoise
         except ImportError:
             if not self._info_warned:
                 log.warning('semsafe_ros.render.information is not available: H_i not accumulated')
                 self._info_warned = True
-            return
+            return none
         if len(self) == 0:
-            return
+            return none
         p = self.params
         noise = self.noise if self.noise is not None else SensorNoise()
         cam = camera.scaled(p.info_width, p.info_height)
@@ -447,18 +485,51 @@ class GaussianFusion:
         # those rows are exported: exporting the whole map every frame costs more than the cull.
         conf = np.nonzero(self.s['hits'] >= p.min_observations)[0]
         rows = conf[self._in_view(self.s['mean'][conf], 3.0 * p.voxel_size, camera, T)]
-        view = self._export(rows)  # tangent sigmas are capped at one voxel
-        prow = np.zeros(0, np.int64)
+        state = {k: v[rows] for k, v in self.s.items() if k != 'info'}
+        prior_view, pids = None, np.zeros(0, np.int64)
         if self.prior is not None and len(self.prior):
             prow = self._in_view(self.prior.means, 3.0 * self.prior.scales.max(axis=1), camera, T)
-            view = self.prior.subset(prow).concatenate(view)
-        if len(view) == 0:
-            return
-        H = np.asarray(position_information(view, cam, T, noise), dtype=np.float64)
-        if len(prow):
-            self.prior.info[prow] += H[:len(prow)]
-        self.s['info'][rows] += H[len(prow):]
+            prior_view, pids = self.prior.subset(prow), self._prior_ids[prow]
+        if len(rows) + len(pids) == 0:
+            return none
+        return state, prior_view, cam, T, noise, state['keys'], pids
+
+    def _view_information(self, state, prior_view, cam, T, noise, keys=None, pids=None):
+        """H_i of the snapshot's Gaussians (prior ones first); runs in the worker thread.
+        Returns (H, seconds) plus the keys and ids passed through."""
+        if state is None:
+            return None, 0.0, keys, pids
+        t0 = time.perf_counter()
+        import torch
+        from semsafe_ros.render.information import position_information
+        view = self._build(state)  # tangent sigmas are capped at one voxel
+        if prior_view is not None:
+            view = prior_view.concatenate(view)
+        n_threads = torch.get_num_threads()
+        if self.params.torch_threads > 0:
+            torch.set_num_threads(int(self.params.torch_threads))
+        try:
+            H = np.asarray(position_information(view, cam, T, noise), dtype=np.float64)
+        finally:
+            if self.params.torch_threads > 0:
+                torch.set_num_threads(n_threads)
+        return H, time.perf_counter() - t0, keys, pids
+
+    def _add_information(self, H, seconds, keys, pids) -> float:
+        """Add a view's H_i to the Gaussians that still exist (found by voxel key / prior id:
+        rows move when Gaussians are created or pruned)."""
+        if H is None:
+            return 0.0
+        n_prior = len(pids)
+        if n_prior:
+            j = np.minimum(np.searchsorted(self._prior_ids, pids), max(len(self._prior_ids) - 1, 0))
+            ok = (len(self._prior_ids) > 0) & (self._prior_ids[j] == pids)
+            self.prior.info[j[ok]] += H[:n_prior][ok]
+        idx = self._lookup(keys)
+        ok = idx >= 0
+        self.s['info'][idx[ok]] += H[n_prior:][ok]
         self._map = None
+        return seconds
 
     @staticmethod
     def _in_view(means: np.ndarray, radius, camera, T) -> np.ndarray:
@@ -476,9 +547,12 @@ class GaussianFusion:
 
     # ---- export ------------------------------------------------------------
     def _export(self, rows: np.ndarray) -> GaussianMap:
+        return self._build({k: v[rows] for k, v in self.s.items()})
+
+    def _build(self, s: dict) -> GaussianMap:
+        """Surface-aligned Gaussians from rows of the fused state (``info`` optional)."""
         p = self.params
-        s = {k: v[rows] for k, v in self.s.items()}
-        n = len(rows)
+        n = len(s['keys'])
         if n == 0:
             g = GaussianMap.empty()
             g.info = np.zeros((0, 3, 3))
@@ -512,7 +586,8 @@ class GaussianFusion:
                            log_scales=np.log(np.stack([s1, s2, s3], 1)),
                            opacity_logits=s['lo'].copy(),
                            f_dc=(np.clip(s['rgb'], 0, 1) - 0.5) / SH_C0,
-                           normals=nrm, info=s['info'].copy())
+                           normals=nrm,
+                           info=s['info'].copy() if 'info' in s else np.zeros((n, 3, 3)))
 
 
 def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int = 1, skip=None,
@@ -537,6 +612,10 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
         st = fusion.integrate(fr.rgb, fr.depth, camera, fr.cam_to_world)
         t_int += st.seconds
         t_info += st.info_seconds
+    t1 = time.perf_counter()
+    fusion.finish_information()  # the last view's H_i
+    t_int += time.perf_counter() - t1
+    t_info += time.perf_counter() - t1
     wall = time.perf_counter() - t0
     n = len(idx)
     return fusion, {'frames': n, 'seconds': wall, 'fps': n / wall if wall > 0 else 0.0,
