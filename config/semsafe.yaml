@@ -22,7 +22,7 @@ gaussian_mapper:
     prior_map: ''
     save_path: gaussian_map.ply
     refine:                # photometric refinement (semsafe_ros.mapping.refine)
-      mode: auto           # auto: on where CUDA exists (seconds per call on a CPU), on, off
+      mode: auto           # auto: on where CUDA exists (seconds per call on a CPU), always, never
       iterations: 10
       every: 10            # every k-th fused frame: a keyframe and a refinement call
       window: 4

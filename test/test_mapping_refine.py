@@ -306,7 +306,7 @@ def test_mapper_node_refines_every_k_frames(icl_dir):
         with pytest.raises(ValueError, match='refine.mode'):
             g.add(GaussianMapperNode, **{'refine.mode': 'sometimes'})
         mapper = g.add(GaussianMapperNode, information=False, **{
-            'refine.mode': 'on', 'refine.every': 2, 'refine.iterations': 2,
+            'refine.mode': 'always', 'refine.every': 2, 'refine.iterations': 2,
             'refine.width': 80, 'refine.height': 60})
         for o in odoms:
             mapper.on_odom(o)

@@ -17,7 +17,8 @@ when it changed. ``~/save_map`` (std_srvs/Trigger) writes it as PLY to
 ``refine.*``: photometric + depth refinement (:mod:`semsafe_ros.mapping.refine`) of the
 Gaussians in view of the last ``refine.window`` keyframes, every ``refine.every`` fused
 frames, in the fusion callback; ``refine.mode`` auto turns it on only where CUDA exists
-(a call takes seconds on a CPU).
+(a call takes seconds on a CPU); always / never force it (not on/off: YAML reads those
+as booleans).
 """
 from __future__ import annotations
 
@@ -82,7 +83,7 @@ class GaussianMapperNode(Node):
         P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
                                  'writes the PLY')
         P['refine.mode'] = declare(self, 'refine.mode', 'auto', 'photometric refinement: '
-                                   'auto (on where CUDA exists), on or off')
+                                   'auto (on where CUDA exists), always or never')
         P['refine.iterations'] = declare(self, 'refine.iterations', 10, 'Adam iterations '
                                          'per refinement call', 1, 10000)
         P['refine.every'] = declare(self, 'refine.every', 10, 'every k-th fused frame is a '
@@ -106,6 +107,9 @@ class GaussianMapperNode(Node):
             self.fusion.load_prior(read_ply(P['prior_map']))
         self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
         self.refiner = _make_refiner(P)
+        if self.refiner is not None:
+            self.get_logger().info(f'photometric refinement on ({self.refiner.device}), every '
+                                   f'{P["refine.every"]} frames')
 
         self.camera = None          # PinholeCamera from CameraInfo
         self.rgb = collections.deque(maxlen=30)    # (stamp, msg)
@@ -318,15 +322,15 @@ class GaussianMapperNode(Node):
 def _make_refiner(P):
     """A MapRefiner from the refine.* parameters, or None when refinement is off."""
     mode = P['refine.mode'].strip().lower()
-    if mode not in ('auto', 'on', 'off'):
-        raise ValueError(f"refine.mode must be auto, on or off, got {P['refine.mode']!r}")
+    if mode not in ('auto', 'always', 'never'):
+        raise ValueError(f"refine.mode must be auto, always or never, got {P['refine.mode']!r}")
     from ..mapping.refine import MapRefiner, RefineParams
     params = RefineParams(iterations=P['refine.iterations'], every=P['refine.every'],
                           window=P['refine.window'], width=P['refine.width'],
                           height=P['refine.height'])
-    if mode == 'on':
+    if mode == 'always':
         params.enabled = True
-    elif mode == 'off':
+    elif mode == 'never':
         params.enabled = False
     return MapRefiner(params) if params.enabled else None
 
