@@ -1,5 +1,4 @@
 """Photometric + depth refinement (mapping/refine.py) on a small real ICL map."""
-import math
 
 import numpy as np
 import pytest
