@@ -3,8 +3,11 @@
 On data/icl_livingroom1 (640x480, PrimeSense intrinsics, Open3D poses):
 
 1. speed: the default mapper (stride 1, pixel stride 4, 3 cm voxels) over the
-   whole sequence, without H_i, with H_i from every view, and from every 5th
-   view (frames/s with image reading included, Gaussians, map and process memory);
+   whole sequence, without H_i, with H_i from every view (default: computed by a
+   worker thread while the next frame is fused), the same computed in line
+   (``info_async`` off, one core), and from every 5th view (frames/s with image
+   reading included, Gaussians, map and process memory, ms per frame of the
+   information model: its own time and what it cost the mapping thread);
 2. accuracy against an Open3D ScalableTSDFVolume (1 cm voxels, 4 cm
    truncation) of the same frames, exact point-to-mesh distance of the means
    and coverage of 200k area-uniform surface samples within 3 cm, with the
@@ -29,6 +32,10 @@ def add_parser(sub):
     p.add_argument('--heldout-frames', type=int, default=None,
                    help='render only this many of the held-out frames (default: all)')
     p.add_argument('--skip-info-run', action='store_true', help='skip the run with H_i')
+    p.add_argument('--speed-only', action='store_true',
+                   help='only the speed runs (1), not accuracy, held-out depth and labelling')
+    p.add_argument('--max-frames', type=int, default=None,
+                   help='map only the first N frames of the sequence in the speed runs')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -87,7 +94,6 @@ def bench_labelling(noise_levels=(0.0, 0.3), views=8, seed=3):
 
 
 def run(args):
-    import json
     import resource
     import time
     from pathlib import Path
@@ -111,17 +117,25 @@ def run(args):
         return sum(getattr(g, n).nbytes for n in g.array_names() if getattr(g, n) is not None) / 2**20
 
     runs = {}
-    for name, info, every in (('without_info', False, 1), ('with_info', True, 1),
-                              ('with_info_every_5', True, 5)):
+    for name, info, every, pipelined in (('without_info', False, 1, True),
+                                         ('with_info', True, 1, True),
+                                         ('with_info_in_line', True, 1, False),
+                                         ('with_info_every_5', True, 5, True)):
         if info and args.skip_info_run:
             continue
-        fusion, st = map_sequence(seq, cam, FusionParams(information=info, info_every=every),
-                                  args.stride)
+        fusion, st = map_sequence(seq, cam, FusionParams(information=info, info_every=every,
+                                                         info_async=pipelined), args.stride,
+                                  max_frames=args.max_frames)
         runs[name] = (fusion, st)
+        n = max(st['frames'], 1)
         out[name] = {'frames': st['frames'], 'fps': st['fps'], 'integrate_fps': st['integrate_fps'],
-                     'info_seconds_per_frame': st['info_seconds'] / max(st['frames'], 1),
+                     'info_async': pipelined,
+                     'info_seconds_per_frame': st['info_seconds'] / n,
+                     'info_compute_seconds_per_frame': st['info_compute_seconds'] / n,
                      'gaussians': len(fusion), 'map_megabytes': mb(fusion.map)}
     out['peak_rss_megabytes'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if args.speed_only:
+        return _report(out, args)
     fusion, st = runs.get('with_info', runs['without_info'])
     t = time.perf_counter()
     mesh = ev.tsdf_reconstruction((seq.frame(i) for i in st['indices']), cam)
@@ -169,21 +183,30 @@ def run(args):
     hd['gaussians'] = len(held_fusion)
     out['heldout_depth'] = hd
     out['labelling'] = bench_labelling()
+    return _report(out, args)
+
+
+def _report(out, args):
+    import json
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"machine: {out['machine']}")
-    for name in ('without_info', 'with_info', 'with_info_every_5'):
+    for name in ('without_info', 'with_info', 'with_info_in_line', 'with_info_every_5'):
         if name in out:
             r = out[name]
-            print(f"{name:>13}: {r['frames']} frames, {r['fps']:.1f} frames/s "
+            print(f"{name:>17}: {r['frames']} frames, {r['fps']:.1f} frames/s "
                   f"(integrate only {r['integrate_fps']:.1f}), {r['gaussians']} Gaussians, "
-                  f"{r['map_megabytes']:.1f} MB map, info {1000 * r['info_seconds_per_frame']:.0f} ms/frame")
+                  f"{r['map_megabytes']:.1f} MB map, info {1000 * r['info_compute_seconds_per_frame']:.0f} "
+                  f"ms/frame ({1000 * r['info_seconds_per_frame']:.0f} in the mapping thread)")
+    if 'accuracy' not in out:
+        return 0
     a = out['accuracy']
     for name in ('gaussian_map', 'naive_map'):
         r = a[name]
         print(f"{name:>13}: {r['points']} points, mean {1000 * r['mean_distance_m']:.2f} mm, "
               f"median {1000 * r['median_distance_m']:.2f} mm, coverage@3cm {100 * r['surface_coverage']:.2f} %")
+    hd = out['heldout_depth']
     print(f"held-out depth: {hd['frames']} frames, median |err| {100 * hd['median_abs_error_m']:.2f} cm, "
           f"coverage {100 * hd['coverage']:.2f} %, {hd['render_seconds_per_frame']:.1f} s/render")
     if 'uncertainty' in out:

@@ -597,7 +597,9 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
 
     Returns the fusion and timing stats: ``frames`` integrated, ``seconds``
     (reading included), ``fps`` = frames / seconds, ``integrate_fps`` (reading
-    excluded), ``info_seconds`` spent in the information model.
+    excluded), ``info_seconds`` the information model cost the caller's thread (all of it
+    in line; with ``info_async`` the snapshot, the wait for the worker and the adding),
+    ``info_compute_seconds`` the information model's own time (in the worker when async).
     """
     fusion = GaussianFusion(params, noise=noise)
     if prior is not None:
@@ -605,19 +607,20 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
     idx = seq.indices(stride, skip)
     if max_frames is not None:
         idx = idx[:max_frames]
-    t_int = t_info = 0.0
+    t_int = t_info = t_compute = 0.0
     t0 = time.perf_counter()
     for i in idx:
         fr = seq.frame(i)
         st = fusion.integrate(fr.rgb, fr.depth, camera, fr.cam_to_world)
         t_int += st.seconds
         t_info += st.info_seconds
+        t_compute += st.info_compute_seconds
     t1 = time.perf_counter()
-    fusion.finish_information()  # the last view's H_i
+    t_compute += fusion.finish_information()  # the last view's H_i
     t_int += time.perf_counter() - t1
     t_info += time.perf_counter() - t1
     wall = time.perf_counter() - t0
     n = len(idx)
     return fusion, {'frames': n, 'seconds': wall, 'fps': n / wall if wall > 0 else 0.0,
                     'integrate_fps': n / t_int if t_int > 0 else 0.0, 'info_seconds': t_info,
-                    'indices': idx}
+                    'info_compute_seconds': t_compute, 'indices': idx}
