@@ -9,7 +9,9 @@ everything in view is surface), at each --resolutions:
 Fisher blocks of the means, depth + colour), and at low resolution
 ``info_pose_grad`` (differentiable blocks, I = tr(H H_prior^-1), backward to the
 pose: what active perception runs) and ``render_backward`` (render + backward to
-all Gaussian parameters).
+all Gaussian parameters). ``pairs`` counts the composited (pixel, Gaussian) pairs,
+``pairs_all`` also those behind the early-termination transmittance --t-min
+(default 1e-4; --t-min 0 turns termination off).
 
 Block approximation (--no-error skips it): on small scenes the exact full
 ``J^T Sigma^-1 J`` (from the exact sparse mean Jacobian) against the per-Gaussian
@@ -39,6 +41,8 @@ def add_parser(sub):
     p.add_argument('--threads', type=int, default=None,
                    help='torch intra-op threads (default: torch\'s own; 1 is much faster when '
                         'other processes share the cores)')
+    p.add_argument('--t-min', type=float, default=None,
+                   help='early-termination transmittance (default: the renderer\'s, 1e-4; 0: off)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -82,6 +86,8 @@ def bench_timings(args, device) -> list:
     import torch
     from semsafe_ros.render import PinholeCamera, map_tensors, render
     from semsafe_ros.render.information import information_utility, position_information
+    from semsafe_ros.render.splat import T_MIN
+    t_min = T_MIN if args.t_min is None else args.t_min
 
     rows = []
     for name, gmap, T in _scenes(args):
@@ -92,11 +98,13 @@ def bench_timings(args, device) -> list:
 
             def do_render():
                 with torch.no_grad():
-                    return render(**ts, camera=cam, cam_to_world=T)
+                    return render(**ts, camera=cam, cam_to_world=T, t_min=t_min)
             t_r, r = _time(do_render, args.repeats)
-            t_i, _ = _time(lambda: position_information(ts, cam, T), args.repeats)
-            row = {'scene': name, 'gaussians': len(gmap), 'resolution': f'{w}x{h}',
-                   'in_view': int(r.ids.numel()), 'pairs': int(r.num_pairs),
+            t_i, _ = _time(lambda: position_information(ts, cam, T, t_min=t_min), args.repeats)
+            with torch.no_grad():
+                all_pairs = render(**ts, camera=cam, cam_to_world=T, t_min=0.0).num_pairs
+            row = {'scene': name, 'gaussians': len(gmap), 'resolution': f'{w}x{h}', 't_min': t_min,
+                   'in_view': int(r.ids.numel()), 'pairs': int(r.num_pairs), 'pairs_all': int(all_pairs),
                    'coverage': float((r.alpha > 0.5).float().mean()),
                    'render': t_r, 'info': t_i}
             if w * h <= 160 * 120:
@@ -104,14 +112,14 @@ def bench_timings(args, device) -> list:
 
                 def pose_grad():
                     pose = torch.as_tensor(T, dtype=torch.float32, device=device).requires_grad_(True)
-                    H = position_information(ts, cam, pose, differentiable=True)
+                    H = position_information(ts, cam, pose, differentiable=True, t_min=t_min)
                     information_utility(H, prior).backward()
                     return pose.grad
                 row['info_pose_grad'], _ = _time(pose_grad, args.repeats)
 
                 def render_backward():
                     p = {k: v.clone().requires_grad_(True) for k, v in ts.items()}
-                    out = render(**p, camera=cam, cam_to_world=T)
+                    out = render(**p, camera=cam, cam_to_world=T, t_min=t_min)
                     (out.depth.sum() + out.color.sum()).backward()
                     return p['means'].grad
                 row['render_backward'], _ = _time(render_backward, args.repeats)
@@ -123,7 +131,7 @@ def bench_timings(args, device) -> list:
 
 def _fmt_timing(row):
     s = (f"{row['scene']:>10} {row['resolution']:>8} in_view {row['in_view']:>7} "
-         f"pairs {row['pairs']:>9} cover {row['coverage']:.2f} | "
+         f"pairs {row['pairs']:>9} (of {row['pairs_all']:>9}) cover {row['coverage']:.2f} | "
          f"render {row['render']['wall_ms']:8.1f} ms (cpu {row['render']['cpu_ms']:8.1f}) | "
          f"info {row['info']['wall_ms']:8.1f} ms")
     if 'info_pose_grad' in row:
