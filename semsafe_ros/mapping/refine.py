@@ -410,11 +410,19 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
         if not (math.isfinite(st.loss_after) and st.loss_after <= st.loss_before):
             st.loss_after, st.terms_after = st.loss_before, st.terms_before
             return done('the loss did not decrease; map unchanged')
+        # Apply the float32 changes to the float64 map, so that what did not move (frozen,
+        # outside the view) keeps its exact values.
         out = gmap.copy()
         r = rows.cpu().numpy()
-        m, q, ls, lo, fdc = (t.double().cpu().numpy() for t in final)
-        out.means[r], out.quats[r], out.log_scales[r] = m, q, ls
-        out.opacity_logits[r], out.f_dc[r] = lo, fdc
+        dm, dq, dls, dlo, dfdc = ((a - b).double().cpu().numpy() for a, b in zip(final, start))
+        q = out.quats[r] / np.linalg.norm(out.quats[r], axis=1, keepdims=True)
+        moved_q = np.abs(dq).max(axis=1) > 0
+        q[moved_q] += dq[moved_q]
+        out.quats[r] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        out.means[r] += dm
+        out.log_scales[r] += dls
+        out.opacity_logits[r] += dlo
+        out.f_dc[r] += dfdc
         out.invalidate()
         out.validate()
         st.accepted = True
