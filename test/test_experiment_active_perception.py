@@ -99,8 +99,12 @@ def test_table_medians_and_targets():
     assert '| 11 |' in row                               # median of 10, 11, 50
     srow = next(line for line in table.splitlines() if '| safety-only |' in line)
     assert '| 20 |' in srow                              # median of 16, 20, inf
-    assert '45% shorter (11.0 s against 20.0 s; target 30%: met)' in notes
-    assert '15% shorter (11.0 s against 13.0 s; target 10%: met)' in notes
+    assert '45% shorter (11.0 s against 20.0 s; target 30% shorter: met)' in notes
+    assert '15% shorter (11.0 s against 13.0 s; target 10% shorter: met)' in notes
+    assert ap._target('x', 12.0, 10.0, 0.1).startswith('x: 20% longer')
+    assert 'not met' in ap._target('x', 12.0, 10.0, 0.1)
+    assert 'did not reach' in ap._target('x', 12.0, math.inf, 0.1)
+    assert 'not comparable' in ap._target('x', math.inf, math.inf, 0.1)
     assert 'median mean h_p 0.1 (met)' in notes
 
 

@@ -519,12 +519,18 @@ def tables(s: Settings, trials: List[Trial]):
 
 
 def _target(label, ours, other, need):
-    if not (math.isfinite(ours) and math.isfinite(other)) or other <= 0:
-        return f'{label}: ours {ours:.1f} s, other {other:.1f} s (not comparable: a median is ' \
-               'unreached)' if not (math.isfinite(ours) and math.isfinite(other)) else label
+    if not math.isfinite(ours) and not math.isfinite(other):
+        return f'{label}: neither median run reached the goal (not comparable)'
+    if not math.isfinite(other):
+        return (f'{label}: ours {ours:.1f} s, the other\'s median run did not reach the goal '
+                '(met, but no ratio to report)')
+    if not math.isfinite(ours):
+        return f'{label}: ours did not reach the goal in the median run, the other in {other:.1f} s ' \
+               '(not met)'
     cut = 1.0 - ours / other
-    return (f'{label}: {100 * cut:.0f}% shorter ({ours:.1f} s against {other:.1f} s; target '
-            f'{100 * need:.0f}%: {"met" if cut >= need else "not met"})')
+    change = f'{100 * cut:.0f}% shorter' if cut >= 0 else f'{-100 * cut:.0f}% longer'
+    return (f'{label}: {change} ({ours:.1f} s against {other:.1f} s; target '
+            f'{100 * need:.0f}% shorter: {"met" if cut >= need else "not met"})')
 
 
 def _setup_note(s: Settings) -> str:
