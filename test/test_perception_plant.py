@@ -9,6 +9,8 @@ import pytest
 
 from semsafe_ros.perception import MaskParams, PerceptionParams, PerceptionUtility
 
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
 
 @pytest.fixture(params=['footprint', 'exact'])
 def plant_setup(plant_map, request):

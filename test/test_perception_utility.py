@@ -11,6 +11,8 @@ from semsafe_ros.perception.utility import (PerceptionParams, PerceptionUtility,
 from semsafe_ros.render.information import information_utility, position_information
 from semsafe_ros.render.synthetic import plane_map
 
+pytestmark = pytest.mark.usefixtures('one_torch_thread')
+
 RES = (40, 30)
 
 

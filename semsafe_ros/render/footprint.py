@@ -321,6 +321,14 @@ class FootprintModel:
         h11 = qc
         h12 = -(qb * tx + qc * ty)
         h22 = qa * tx * tx + 2 * qb * tx * ty + qc * ty * ty
+        # the footprint shrinks as z grows (Sigma_2d - blur ~ 1/z^2): d alpha/dz gains
+        # -alpha d^T Q Sigma_g Q d / z, whose square integrates (Gaussian moments) to
+        # 2 m [(3/4) tr(Q Sigma_g)^2 - det(Q Sigma_g)] / z^2 (with the 1/2 of f below)
+        blur = p.blur
+        ga, gc = a - blur, c - blur
+        trG = (c * ga - 2 * b * b + a * gc) / det            # tr(Q Sigma_g)
+        detG = (ga * gc - b * b).clamp_min(0.0) / det
+        h22 = h22 + 2.0 * (0.75 * trG * trG - detG) * iz * iz
         f = 0.5 * K_grad * scale
         zero = torch.zeros_like(z)
         Hc = torch.stack([h00, h01, h02, h01, h11, h12, h02, h12, h22], dim=1).view(-1, 3, 3) \
