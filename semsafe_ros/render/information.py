@@ -162,8 +162,8 @@ def _band_moments(bp, noise: SensorNoise, bg, cz: torch.Tensor) -> torch.Tensor:
     cs_end = torch.index_select(cs, 1, ends)
     tot = (cs_end - torch.index_select(cs, 1, starts) + torch.index_select(X, 1, starts)).to(dt)
     # the rest only for the live pairs
-    k, seg, a, T, w, unclamped, dx, dy = bp.live_pairs(bp.k, bp.seg, bp.alpha, bp.T, w,
-                                                       bp.unclamped, bp.dx, bp.dy)
+    k, seg, a, T, w = bp.live_pairs(bp.k, bp.seg, bp.alpha, bp.T, w)
+    dx, dy, unclamped = bp.dx, bp.dy, bp.unclamped
     if bp.live is not None:
         cs = torch.index_select(cs, 1, bp.live)
     S1, Sc0, Sc1, Sc2, Sz = (torch.index_select(cs_end, 1, seg) - cs).to(dt).unbind(0)
@@ -203,49 +203,60 @@ def _band_moments(bp, noise: SensorNoise, bg, cz: torch.Tensor) -> torch.Tensor:
     return torch.cat(rows, 0)
 
 
+# Per-Gaussian math below runs on (..., K) tensors, K last: every op is then one contiguous,
+# vectorised pass (batches of tiny 3x3 matrix products are slow on CPU).
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    """(K, ...) -> (..., K) contiguous."""
+    return x.permute(*range(1, x.dim()), 0).contiguous()
+
+
 def _quad(a0, a1, b0, b1):
-    """Coefficients of (a . d)(b . d) on (dx^2, dx dy, dy^2)."""
-    return torch.stack([a0 * b0, a0 * b1 + a1 * b0, a1 * b1], 1)
+    """Coefficients of (a . d)(b . d) on (dx^2, dx dy, dy^2), (3, K)."""
+    return torch.stack([a0 * b0, a0 * b1 + a1 * b0, a1 * b1], 0)
 
 
 def _alpha_coefficients(proj: Projected, camera: PinholeCamera) -> torch.Tensor:
-    """(K, 5, 3): d alpha / d p_cam = alpha C^T m(d), m = (dx, dy, dx^2, dx dy, dy^2).
+    """(5, 3, K): d alpha / d p_cam = alpha C^T m(d), m = (dx, dy, dx^2, dx dy, dy^2).
 
     alpha = o exp(-q/2), q = d^T Q d, d = pixel - m2d(p), Q = (J Sigma_c J^T + b I)^-1, J
     the pinhole Jacobian at p: -dq/dp / 2 = J^T Q d (through m2d) + the change of Q with J,
     v^T (dJ/dp_k) Sigma_c J^T v with v = Q d, quadratic in d."""
     fx, fy = camera.fx, camera.fy
-    x, y, z = proj.pc.unbind(1)
-    q0, q1, q2 = proj.conic.unbind(1)                       # Q = [[q0, q1], [q1, q2]]
+    x, y, z = _rows(proj.pc).unbind(0)
+    q0, q1, q2 = _rows(proj.conic).unbind(0)                # Q = [[q0, q1], [q1, q2]]
     iz = 1.0 / z
     iz2 = iz * iz
     # L = J^T Q (3 x 2): J^T v = L d
     L = torch.stack([fx * iz * q0, fx * iz * q1,
                      fy * iz * q1, fy * iz * q2,
                      -(fx * x * q0 + fy * y * q1) * iz2, -(fx * x * q1 + fy * y * q2) * iz2],
-                    1).view(-1, 3, 2)
-    Gm = proj.cov_cam @ L                                   # Sigma_c J^T v = Gm d
-    g0, g1, g2 = Gm.unbind(1)                               # rows, (K, 2) each
-    u0 = _quad(q0, q1, g2[:, 0], g2[:, 1]) * (-fx * iz2)[:, None]
-    u1 = _quad(q1, q2, g2[:, 0], g2[:, 1]) * (-fy * iz2)[:, None]
+                    0).view(3, 2, -1)
+    Gm = (_rows(proj.cov_cam)[:, :, None] * L[None]).sum(1)  # Sigma_c J^T v = Gm d, (3, 2, K)
+    (g00, g01), (g10, g11), (g20, g21) = (g.unbind(0) for g in Gm.unbind(0))
+    u0 = _quad(q0, q1, g20, g21) * (-fx * iz2)
+    u1 = _quad(q1, q2, g20, g21) * (-fy * iz2)
     h0 = 2 * x * iz
     h1 = 2 * y * iz
-    u2 = (_quad(q0, q1, h0 * g2[:, 0] - g0[:, 0], h0 * g2[:, 1] - g0[:, 1]) * fx
-          + _quad(q1, q2, h1 * g2[:, 0] - g1[:, 0], h1 * g2[:, 1] - g1[:, 1]) * fy) * iz2[:, None]
-    return torch.cat([L.transpose(1, 2), torch.stack([u0, u1, u2], 2)], 1)
+    u2 = (_quad(q0, q1, h0 * g20 - g00, h0 * g21 - g01) * fx
+          + _quad(q1, q2, h1 * g20 - g10, h1 * g21 - g11) * fy) * iz2
+    return torch.cat([L.transpose(0, 1), torch.stack([u0, u1, u2], 1)], 0)
+
+
+_MMT_FLAT = [i for row in _MMT for i in row]
 
 
 def _blocks_from_moments(E: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
-    """(K, 3, 3) camera-frame blocks from the summed moments (K, NUM_MOMENTS) and C."""
+    """(3, 3, K) camera-frame blocks from the summed moments (NUM_MOMENTS, K) and C."""
     nh, nl = len(_M_HI), len(_M_LO)
-    M = E[:, :nh][:, torch.tensor(_MMT, device=E.device).view(-1)].view(-1, nl, nl)
-    Ct = C.transpose(1, 2)
-    H = Ct @ M @ C
-    cb = (Ct @ E[:, nh:nh + nl, None]).squeeze(2)           # (K, 3)
-    zero = torch.zeros_like(E[:, -1])
-    ez = torch.stack([zero, zero, torch.ones_like(zero)], 1)
-    cross = cb[:, :, None] * ez[:, None, :]
-    return H + cross + cross.transpose(1, 2) + E[:, -1, None, None] * (ez[:, :, None] * ez[:, None, :])
+    M = torch.index_select(E, 0, torch.tensor(_MMT_FLAT, device=E.device)).view(nl, nl, -1)
+    MC = (M[:, :, None] * C[None]).sum(1)                    # (5, 3, K)
+    H = (C[:, :, None] * MC[:, None]).sum(0)                 # C^T M C, (3, 3, K)
+    cb = (C * E[nh:nh + nl, None]).sum(0)                    # C^T b, (3, K)
+    zero = torch.zeros_like(cb)
+    cross = torch.stack([zero, zero, cb], 1)                 # (C^T b) e_z^T
+    ezz = torch.zeros_like(H)
+    ezz[2, 2] = E[-1]
+    return H + cross + cross.transpose(0, 1) + ezz
 
 
 def _per_k(proj: Projected) -> torch.Tensor:
@@ -348,9 +359,13 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
                 if bp is None:
                     continue
                 E = E.index_add(1, bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
-        Hc = _blocks_from_moments(E.T, _alpha_coefficients(proj, camera))
-        Hk = proj.R @ Hc @ proj.R.T    # camera frame -> world: d/dmu = (d/dp_cam) R^T
-        H = torch.zeros(n, 3, 3, dtype=dt, device=dev).index_add(0, proj.ids, Hk)
+        Hc = _blocks_from_moments(E, _alpha_coefficients(proj, camera))
+        # camera frame -> world: d/dmu = (d/dp_cam) R^T, H_world = R H_cam R^T
+        R = proj.R
+        A = (Hc[None] * R[:, None, :, None]).sum(2)                   # A[l, j] = (H_cam R^T)[j, l]
+        Hw = (R[:, None, :, None] * A[None]).sum(2)                   # (3, 3, K)
+        H = torch.zeros(9, n, dtype=dt, device=dev).index_add(1, proj.ids, Hw.reshape(9, -1))
+        H = H.T.reshape(n, 3, 3)
         if ids is not None:
             idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())
             if idx.size and (idx.min() < -n or idx.max() >= n):

@@ -225,22 +225,23 @@ def row_bands(proj: Projected, max_pairs: int) -> List[tuple]:
 
 @dataclass
 class BandPairs:
-    """Composited pairs of one band, sorted by pixel then depth."""
+    """The pairs of one band, sorted by pixel then depth. ``dx``, ``dy`` and ``unclamped``
+    are only needed for the live pairs and are held only for those (``live`` order)."""
     k: torch.Tensor          # (P,) depth rank of the Gaussian (index into Projected)
     pix: torch.Tensor        # (P,) flat pixel index in the full image
     seg: torch.Tensor        # (P,) 0..S-1 segment (= pixel) id within the band
     starts: torch.Tensor     # (S,) index of each pixel's first pair
     seg_pix: torch.Tensor    # (S,) flat pixel index of each segment
-    dx: torch.Tensor         # (P,) pixel minus projected mean, x
-    dy: torch.Tensor         # (P,) and y
     alpha: torch.Tensor      # (P,) clamped alpha
-    unclamped: torch.Tensor  # (P,) bool: alpha below the clamp (has a gradient)
     T: torch.Tensor          # (P,) transmittance before this Gaussian
     w: torch.Tensor          # (P,) T * alpha
-    live: Optional[torch.Tensor] = None  # indices of the pairs with T >= t_min (None: all)
+    live: Optional[torch.Tensor]  # indices of the pairs with T >= t_min (None: all)
+    dx: torch.Tensor         # (P_live,) pixel minus projected mean, x
+    dy: torch.Tensor         # (P_live,) and y
+    unclamped: torch.Tensor  # (P_live,) bool: alpha below the clamp (has a gradient)
 
     def live_pairs(self, *xs: torch.Tensor):
-        """``xs`` (per-pair tensors) restricted to the live pairs."""
+        """``xs`` (tensors over all P pairs) restricted to the live pairs."""
         return xs if self.live is None else tuple(gather(x, self.live) for x in xs)
 
 
@@ -316,9 +317,9 @@ def band_pairs(proj: Projected, r0: int, r1: int, t_min: float = T_MIN) -> Optio
         local, order = torch.sort(local, stable=True)
         fin = gather(keep, order)
         del keep, order
+        first = torch.ones_like(local, dtype=torch.bool)
+        first[1:] = local[1:] != local[:-1]
         pix = local.long() + r0 * W
-        first = torch.ones_like(pix, dtype=torch.bool)
-        first[1:] = pix[1:] != pix[:-1]
         seg = torch.cumsum(first, 0) - 1
         starts = torch.nonzero(first).squeeze(1)
         seg_pix = gather(pix, starts)
@@ -332,14 +333,16 @@ def band_pairs(proj: Projected, r0: int, r1: int, t_min: float = T_MIN) -> Optio
         k = gather(k, fin).long()
     if torch.is_grad_enabled() and packed.requires_grad:  # recompute on the kept pairs, in the graph
         dx, dy, raw = _alpha(torch.index_select(packed, 1, k), gather(px, fin), gather(py, fin))
-        unclamped = raw < ALPHA_MAX
         alpha = raw.clamp(max=ALPHA_MAX)
         T = _transmittance(torch.log1p(-alpha), starts, seg)
+        if live is not None:
+            dx, dy = gather(dx, live), gather(dy, live)
     else:
-        dx, dy = gather(dx, fin), gather(dy, fin)
-        unclamped = raw < ALPHA_MAX
         alpha = raw.clamp(max=ALPHA_MAX)
-    return BandPairs(k, pix, seg, starts, seg_pix, dx, dy, alpha, unclamped, T, T * alpha, live)
+        at = fin if live is None else gather(fin, live)
+        dx, dy = gather(dx, at), gather(dy, at)
+    unclamped = (alpha if live is None else gather(alpha, live)).detach() < ALPHA_MAX
+    return BandPairs(k, pix, seg, starts, seg_pix, alpha, T, T * alpha, live, dx, dy, unclamped)
 
 
 def segment_sum(x: torch.Tensor, seg: torch.Tensor, n: int) -> torch.Tensor:
