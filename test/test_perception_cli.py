@@ -37,6 +37,21 @@ def test_info_json_contract(wall_ply, capsys):
     assert away['info'] == 0.0 and away['grad_pose'] == [0.0] * 4
 
 
+def test_info_model_flag_both_models(wall_ply, capsys):
+    outs = {m: run_json(capsys, '--map', str(wall_ply), '--pose', '0,0,0,0.1', '--resolution',
+                        '32x24', '--model', m) for m in ('footprint', 'exact')}
+    assert outs['footprint']['model'] == 'footprint' and outs['footprint']['gradient'] == 'autograd'
+    assert outs['exact']['model'] == 'exact' and outs['exact']['gradient'] == 'fd'
+    for out in outs.values():
+        assert out['info'] > 0 and len(out['grad_pose']) == 4
+    # the same masked set, and I on the same scale (docs/perception.md: the ratio)
+    assert outs['footprint']['masked'] == outs['exact']['masked']
+    assert 0.2 < outs['footprint']['info'] / outs['exact']['info'] < 5.0
+    with pytest.raises(SystemExit):   # argparse: invalid choice
+        main(['info', '--map', str(wall_ply), '--pose', '0,0,0,0', '--model', 'magic'])
+    capsys.readouterr()
+
+
 def test_info_path_file_and_text_output(wall_ply, tmp_path, capsys):
     csv = tmp_path / 'path.csv'
     csv.write_text('x,y\n1.3,-0.5\n1.3,0.5\n')  # along the wall, at the pose height

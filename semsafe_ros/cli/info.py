@@ -29,9 +29,13 @@ def add_parser(sub):
                         '(default 0,0,0,0: at the base origin, looking along the heading)')
     p.add_argument('--info-threshold', type=float, default=None,
                    help='I_c (default the library default, 0.2: docs/perception.md)')
-    p.add_argument('--gradient', choices=('fd', 'autograd'), default='fd',
-                   help='fd: central differences over a few pixels (smoothed, default); '
-                        'autograd: pointwise derivative through the renderer')
+    p.add_argument('--model', choices=('footprint', 'exact'), default=None,
+                   help='information model: footprint (closed form per Gaussian, fast; the '
+                        'default) or exact (the pair renderer; docs/perception.md)')
+    p.add_argument('--gradient', choices=('auto', 'fd', 'autograd'), default='auto',
+                   help="auto (default): the model's own (footprint: autograd, exact: fd); "
+                        'fd: central differences over a few pixels (smoothed); '
+                        'autograd: pointwise derivative')
     p.add_argument('--r-min', type=float, default=0.3, help='mask radius far from hazards')
     p.add_argument('--beta1', type=float, default=0.5, help='extra mask radius at contact')
     p.add_argument('--beta2', type=float, default=2.0, help='decay of the extra radius')
@@ -114,6 +118,8 @@ def run(args):
     if len(gmap) == 0:
         raise ValueError(f'{args.map}: the map has no Gaussians')
     kw = {} if args.info_threshold is None else {'info_threshold': args.info_threshold}
+    if args.model is not None:
+        kw['model'] = args.model
     params = PerceptionParams(mask=MaskParams(r_min=args.r_min, beta_1=args.beta1,
                                               beta_2=args.beta2),
                               resolution=res, gradient=args.gradient,
@@ -132,7 +138,8 @@ def run(args):
     out = v.as_dict()
     out['time_ms'] = 1e3 * (time.perf_counter() - t0)  # mask (with min rho) + I + gradient
     out.update({'info_threshold': params.info_threshold, 'waypoints': int(len(path)),
-                'resolution': f'{res[0]}x{res[1]}', 'gradient': params.gradient})
+                'resolution': f'{res[0]}x{res[1]}', 'gradient': params.gradient_mode,
+                'model': params.model})
     if args.json:
         print(json.dumps(out))
     else:
@@ -143,5 +150,6 @@ def run(args):
               f"d/dyaw {g[3]:.6g}")
         print(f"{'masked':>12}: {out['masked']} Gaussians ({out['visible']} in view, "
               f"{out['rendered']} rendered)")
-        print(f"{'time_ms':>12}: {out['time_ms']:.1f}  ({out['resolution']}, {out['gradient']})")
+        print(f"{'time_ms':>12}: {out['time_ms']:.1f}  ({out['resolution']}, {out['model']} model, "
+              f"{out['gradient']} gradient)")
     return 0
