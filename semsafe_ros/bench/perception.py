@@ -7,9 +7,19 @@ straight ahead) holds about that many Gaussians; then the median wall time of
 ``PerceptionUtility.evaluate`` over --repeats runs (after one warm-up), and its
 process CPU time (all torch threads; less sensitive to a shared machine), for:
 
-- ``value``: mask + I only (one render of the view set);
-- ``fd``: I and the smoothed central-difference gradient (the default; 9 renders);
-- ``autograd``: I and the pointwise gradient by autograd (1 render + backward).
+- ``value``: mask + I only;
+- ``fd``: I and the smoothed central-difference gradient (the exact model's default;
+  9 evaluations);
+- ``autograd``: I and the pointwise gradient by autograd (the footprint model's default;
+  1 evaluation + backward);
+
+for each information model of --models: ``footprint`` (closed form per Gaussian,
+render/footprint.py, the default) and ``exact`` (the pair renderer). Keys are
+``<model>_<mode>_ms`` (wall) and ``<model>_<mode>_cpu_ms``.
+
+``--agreement N`` instead compares the two models (perception/agreement.py) over N
+random poses around each scene's masked set: I ratio, rank correlation across poses,
+gradient cosine against the exact model's FD gradient, per-Gaussian trace agreement.
 
 Scenes: ``plant`` (the real splat, 113,648 Gaussians, robot 1.2 units from it,
 looking at it) and ``room`` (synthetic ICL-like room of --room-size surface
@@ -30,7 +40,10 @@ def add_parser(sub):
     p.add_argument('--masked', default='5000,20000,50000',
                    help='target masked-set sizes (default 5000,20000,50000)')
     p.add_argument('--resolutions', default='80x60,160x120', help='WxH list (default 80x60,160x120)')
+    p.add_argument('--models', default='footprint,exact', help='footprint, exact')
     p.add_argument('--modes', default='value,fd,autograd', help='value, fd, autograd')
+    p.add_argument('--agreement', type=int, default=0, metavar='N',
+                   help='compare the models over N random poses per row instead of timing')
     p.add_argument('--repeats', type=int, default=3, help='timed runs per row (default 3)')
     p.add_argument('--threads', type=int, default=None, help='torch threads (default torch\'s)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
@@ -95,6 +108,11 @@ def run(args):
     for m in modes:
         if m not in ('value', 'fd', 'autograd'):
             raise ValueError(f'unknown mode {m!r} (value, fd, autograd)')
+    models = [m.strip() for m in args.models.split(',') if m.strip()]
+    for m in models:
+        if m not in ('footprint', 'exact'):
+            raise ValueError(f'unknown model {m!r} (footprint, exact)')
+    columns = [(model, mode) for model in models for mode in modes]
     targets = [int(v) for v in args.masked.split(',')]
     rows = []
     for name, gmap, pose in _scenes(args):
@@ -105,8 +123,29 @@ def run(args):
                 w, h = (int(v) for v in res.lower().split('x'))
                 row = {'scene': name, 'gaussians': len(gmap), 'target_masked': target,
                        'r_min': r, 'resolution': f'{w}x{h}'}
-                for mode in modes:
-                    params = PerceptionParams(mask=mask, resolution=(w, h),
+                if args.agreement:
+                    from semsafe_ros.perception.agreement import compare_models, random_poses
+                    util = PerceptionUtility(gmap, params=PerceptionParams(mask=mask))
+                    ids = util.masked(util.nominal_path(pose))
+                    centre = gmap.means[ids].mean(axis=0) if len(ids) else pose[:3]
+                    t0 = time.perf_counter()
+                    agr = compare_models(gmap, random_poses(centre, args.agreement, seed=0), ids,
+                                         PerceptionParams(mask=mask, resolution=(w, h)),
+                                         gradient_poses=max(1, args.agreement // 3))
+                    row.update({k: v for k, v in agr.items()
+                                if k not in ('info_footprint', 'info_exact')},
+                               seconds=time.perf_counter() - t0)
+                    rows.append(row)
+                    if not args.json:
+                        print(f"{name:>10} masked {agr['masked']:>6} {row['resolution']:>8} | "
+                              f"ratio {agr['ratio_median']:.3f} (IQR {agr['ratio_iqr'][0]:.2f}-"
+                              f"{agr['ratio_iqr'][1]:.2f}) rel.err {agr['rel_error_median']:.3f} "
+                              f"spearman {agr['spearman']:.3f} grad cos "
+                              f"{agr['grad_cosine_median']:.3f} trace spearman "
+                              f"{agr['trace_spearman_median']:.3f}", flush=True)
+                    continue
+                for model, mode in columns:
+                    params = PerceptionParams(mask=mask, resolution=(w, h), model=model,
                                               gradient='autograd' if mode == 'autograd' else 'fd')
                     util = PerceptionUtility(gmap, params=params)
                     grad = mode != 'value'
@@ -117,18 +156,20 @@ def run(args):
                         v = util.evaluate(pose, gradient=grad)
                         times.append(time.perf_counter() - t0)
                         cpu.append(time.process_time() - c0)
-                    row.update({'masked': v.masked, 'visible': v.visible, 'rendered': v.rendered,
-                                'info': v.info, f'{mode}_ms': 1e3 * float(np.median(times)),
-                                f'{mode}_cpu_ms': 1e3 * float(np.median(cpu))})
+                    key = f'{model}_{mode}'
+                    row.update({'masked': v.masked, 'visible': v.visible,
+                                f'{model}_rendered': v.rendered, f'{model}_info': v.info,
+                                f'{key}_ms': 1e3 * float(np.median(times)),
+                                f'{key}_cpu_ms': 1e3 * float(np.median(cpu))})
                     if grad:
-                        row[f'{mode}_grad'] = [float(g) for g in v.grad_pose]
+                        row[f'{key}_grad'] = [float(g) for g in v.grad_pose]
                 rows.append(row)
                 if not args.json:
-                    ts = '  '.join(f"{m} {row[m + '_ms']:9.1f} ms (cpu {row[m + '_cpu_ms']:9.1f})"
-                                   for m in modes)
+                    ts = '  '.join(f"{mo}/{m} {row[f'{mo}_{m}_ms']:8.1f} ms "
+                                   f"(cpu {row[f'{mo}_{m}_cpu_ms']:8.1f})" for mo, m in columns)
+                    rend = '/'.join(str(row.get(f'{mo}_rendered', '-')) for mo in models)
                     print(f"{name:>10} masked {row['masked']:>6} (visible {row['visible']:>6}, "
-                          f"rendered {row['rendered']:>6}) {row['resolution']:>8} | {ts}",
-                          flush=True)
+                          f"rendered {rend}) {row['resolution']:>8} | {ts}", flush=True)
     if args.json:
         print(json.dumps({'machine': info, 'rows': rows}))
     return 0
