@@ -8,9 +8,11 @@ from .cbf_qp import CbfQpController, QpParams, QpResult
 from .dynamics import Ackermann, DoubleIntegrator, Dynamics, Unicycle, make_dynamics
 from .nominal import PDGoal, PurePursuit
 from .planner import AStarPlanner, GridParams, OccupancyGrid, PlanResult, ReplanningPlanner
-from .rows import RowGains, perception_row, safety_row
+from .rows import (RowGains, braking_barrier, braking_row, perception_row, safety_row,
+                   stopping_distance)
 
 __all__ = ['DriveCommand', 'TwistCommand', 'ackermann_drive', 'twist', 'CbfQpController', 'QpParams',
            'QpResult', 'Ackermann', 'DoubleIntegrator', 'Dynamics', 'Unicycle', 'make_dynamics',
            'PDGoal', 'PurePursuit', 'AStarPlanner', 'GridParams', 'OccupancyGrid', 'PlanResult',
-           'ReplanningPlanner', 'RowGains', 'perception_row', 'safety_row']
+           'ReplanningPlanner', 'RowGains', 'perception_row', 'safety_row', 'braking_barrier',
+           'braking_row', 'stopping_distance']
