@@ -300,8 +300,16 @@ def test_mapper_node_refines_every_k_frames(icl_dir):
     g = Graph('refine')
     try:
         auto = g.add(GaussianMapperNode, information=False)
+        assert auto.refiner is None and auto.refine_params is not None  # resolved at frame 1
+        auto._start_refiner()
         assert (auto.refiner is not None) == torch.cuda.is_available()
         g.remove(auto)
+        never = g.add(GaussianMapperNode, **{'refine.mode': 'never'})
+        assert never.refine_params is None
+        g.remove(never)
+        from rclpy.exceptions import InvalidParameterValueException
+        with pytest.raises(InvalidParameterValueException, match='refine.window'):
+            g.add(GaussianMapperNode, **{'refine.window': 0})   # the descriptor's range
         with pytest.raises(ValueError, match='refine.mode'):
             g.add(GaussianMapperNode, **{'refine.mode': 'sometimes'})
         mapper = g.add(GaussianMapperNode, information=False, **{

@@ -106,10 +106,10 @@ class GaussianMapperNode(Node):
                 raise FileNotFoundError(f'prior_map {P["prior_map"]!r} not found')
             self.fusion.load_prior(read_ply(P['prior_map']))
         self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
-        self.refiner = _make_refiner(P)
-        if self.refiner is not None:
-            self.get_logger().info(f'photometric refinement on ({self.refiner.device}), every '
-                                   f'{P["refine.every"]} frames')
+        # Checked now; the refiner (and torch, to resolve auto) starts with the first frame,
+        # so that start-up stays as fast as without refinement.
+        self.refine_params = _refine_params(P)
+        self.refiner = None
 
         self.camera = None          # PinholeCamera from CameraInfo
         self.rgb = collections.deque(maxlen=30)    # (stamp, msg)
@@ -268,12 +268,25 @@ class GaussianMapperNode(Node):
         self.diag.set('map_gaussians', st.gaussians)
         self.diag.set('invalid_depth_fraction', bad)
         self.diag.status(Diagnostics.OK, 'mapping')
+        if self.refine_params is not None and self.refiner is None:
+            self._start_refiner()
         if self.refiner is not None and self.refiner.add_frame(
                 rgb, depth, self.camera, T_base @ self.base_T_cam, self._p['min_depth'],
                 self._p['max_depth']):
             self._refine()
         if self.diag.counters.get('maps_published', 0) == 0:
             self.publish_map()  # the first map goes out at once: everyone downstream waits for it
+
+    def _start_refiner(self):
+        """Resolve refine.mode auto (CUDA present?) and create the refiner, or turn it off."""
+        from ..mapping.refine import MapRefiner, _cuda_available
+        params, self.refine_params = self.refine_params, None
+        if self._p['refine.mode'].strip().lower() == 'auto':
+            params.enabled = _cuda_available()
+        if params.enabled:
+            self.refiner = MapRefiner(params)
+            self.get_logger().info(f'photometric refinement on ({self.refiner.device}), every '
+                                   f'{params.every} frames')
 
     def _refine(self):
         try:
@@ -319,20 +332,18 @@ class GaussianMapperNode(Node):
         return response
 
 
-def _make_refiner(P):
-    """A MapRefiner from the refine.* parameters, or None when refinement is off."""
+def _refine_params(P):
+    """RefineParams from the refine.* parameters (checked, without importing torch), or None
+    for refine.mode never. ``enabled`` is resolved for auto when the first frame comes."""
     mode = P['refine.mode'].strip().lower()
     if mode not in ('auto', 'always', 'never'):
         raise ValueError(f"refine.mode must be auto, always or never, got {P['refine.mode']!r}")
-    from ..mapping.refine import MapRefiner, RefineParams
-    params = RefineParams(iterations=P['refine.iterations'], every=P['refine.every'],
-                          window=P['refine.window'], width=P['refine.width'],
-                          height=P['refine.height'])
-    if mode == 'always':
-        params.enabled = True
-    elif mode == 'never':
-        params.enabled = False
-    return MapRefiner(params) if params.enabled else None
+    if mode == 'never':
+        return None
+    from ..mapping.refine import RefineParams
+    return RefineParams(enabled=mode == 'always', iterations=P['refine.iterations'],
+                        every=P['refine.every'], window=P['refine.window'],
+                        width=P['refine.width'], height=P['refine.height'])
 
 
 def _interpolate(T0, T1, a: float):
