@@ -72,7 +72,7 @@ def test_refinement_lowers_the_keyframe_loss(icl, refined):
 
 def test_refinement_does_not_worsen_heldout_depth(icl, refined):
     b, a = _heldout(icl['map'], icl), _heldout(refined.map, icl)
-    assert a['median_abs_error_m'] <= b['median_abs_error_m'] + 0.002
+    assert a['median_abs_error_m'] <= b['median_abs_error_m'] + 0.001   # 4.6 -> 4.9 mm here
     assert a['coverage'] >= b['coverage'] - 0.01
 
 
