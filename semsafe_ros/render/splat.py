@@ -104,12 +104,19 @@ def pose_tensor(cam_to_world, dtype, device) -> torch.Tensor:
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """(N, 4) quaternions wxyz (normalised here) -> (N, 3, 3)."""
-    q = q / q.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(1)
+    return _rotmat_rows(q.T.contiguous()).permute(2, 0, 1)
+
+
+def _rotmat_rows(q: torch.Tensor) -> torch.Tensor:
+    """(4, N) quaternion rows wxyz (normalised here) -> (3, 3, N). Per-Gaussian algebra runs
+    on N-last rows: batches of tiny 3x3 matrix products are slow on CPU."""
+    w, x, y, z = q.unbind(0)
+    n = (w * w + x * x + y * y + z * z).sqrt().clamp_min(1e-12)  # (norm over dim 0 is slow)
+    w, x, y, z = w / n, x / n, y / n, z / n
     return torch.stack([
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=1).view(-1, 3, 3)
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=0).view(3, 3, -1)
 
 
 def _check_inputs(means, quats, log_scales, opacity, colors):
@@ -157,19 +164,19 @@ def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, ca
 
     mu, o, col = gather(means, ids), gather(opacity, ids), gather(colors, ids)
     pc = (mu - t) @ R                                   # (K, 3) camera frame
-    Rg = quat_to_rotmat(gather(quats, ids))
-    S2 = torch.exp(2.0 * gather(log_scales, ids))
-    cov_w = (Rg * S2[:, None, :]) @ Rg.transpose(1, 2)  # R diag(s^2) R^T
-    cov_c = R.T @ cov_w @ R                             # W Sigma W^T, W = R^T
-    x, y, z = pc.unbind(1)
+    # camera-frame covariance W Rg diag(s^2) Rg^T W^T, W = R^T, on K-last rows
+    Wg = (R[:, :, None, None] * _rotmat_rows(gather(quats, ids).T.contiguous())[:, None]).sum(0)
+    Ws = Wg * torch.exp(2.0 * gather(log_scales, ids)).T[None]
+    cov_c = (Ws[:, None] * Wg[None]).sum(2)             # (3, 3, K)
+    x, y, z = pc.T.contiguous().unbind(0)
     iz = 1.0 / z
-    zero = torch.zeros_like(z)
-    J = torch.stack([fx * iz, zero, -fx * x * iz * iz,
-                     zero, fy * iz, -fy * y * iz * iz], dim=1).view(-1, 2, 3)
-    cov2 = J @ cov_c @ J.transpose(1, 2)
-    a = cov2[:, 0, 0] + blur
-    b = cov2[:, 0, 1]
-    c = cov2[:, 1, 1] + blur
+    # Sigma_2d = J cov_c J^T, J = [[ja, 0, jb], [0, jc, jd]] the pinhole Jacobian
+    ja, jb, jc, jd = fx * iz, -fx * x * iz * iz, fy * iz, -fy * y * iz * iz
+    (s00, s01, s02), (_, s11, s12), (_, _, s22) = (r.unbind(0) for r in cov_c.unbind(0))
+    a = ja * (ja * s00 + 2.0 * jb * s02) + jb * jb * s22 + blur
+    b = ja * (jc * s01 + jd * s02) + jb * (jc * s12 + jd * s22)
+    c = jc * (jc * s11 + 2.0 * jd * s12) + jd * jd * s22 + blur
+    cov_c = cov_c.permute(2, 0, 1)                      # (K, 3, 3) view
     det = (a * c - b * b).clamp_min(1e-12)
     conic = torch.stack([c / det, -b / det, a / det], dim=1)
     mean2d = torch.stack([fx * x * iz + cx, fy * y * iz + cy], dim=1)
