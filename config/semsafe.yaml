@@ -63,6 +63,7 @@ barrier_node:
       enabled: false
       rate_hz: 2.0
       info_threshold: 0.05
+      model: footprint     # information model of I: footprint (closed form) or exact
       max_age: 2.0
 
 astar_planner:

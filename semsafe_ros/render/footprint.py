@@ -106,6 +106,8 @@ class FootprintModel:
             self.cov6 = torch.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2],
                                      cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], 1)
         self.renderable = torch.nonzero(ts['opacity'] >= ALPHA_MIN).squeeze(1)
+        # what the buffer reads per Gaussian, in one row: mean, covariance, opacity, colour
+        self._packed = torch.cat([self.means, self.cov6, self.opacity[:, None], self.colors], 1)
 
     def __len__(self):
         return self.means.shape[0]
@@ -140,7 +142,7 @@ class FootprintModel:
         return pc, u, v, a, b, c, iz, tx, ty
 
     # ---- the footprint buffer -----------------------------------------------------
-    def buffer(self, R, t, cam: PinholeCamera, near, far, background=None):
+    def buffer(self, R, t, cam: PinholeCamera, near, far, background=None, depth_range=None):
         """Composited footprint volume for one view (no gradient).
 
         A splat whose footprint is about a pixel (sigma <= ``point_sigma``) scatters its
@@ -150,7 +152,6 @@ class FootprintModel:
         scatters bilinearly at the pyramid level whose cell matches its footprint (level
         L: cells of 2^L px), so it covers its area; the levels are upsampled to pixels and
         summed (optical depth and its moments add)."""
-        import torch.nn.functional as F
         p = self.params
         W, H = cam.width, cam.height
         dev = self.means.device
@@ -158,33 +159,38 @@ class FootprintModel:
         with torch.no_grad():
             R, t = R.detach(), t.detach()
             ids = self.renderable
-            pc = (self.means[ids] - t) @ R
-            z = pc[:, 2]
+            z = (torch.index_select(self.means, 0, ids) - t) @ R[:, 2]
             ids = ids[(z > near) & (z < far)]
-            _, u, v, a, b, c, iz, _, _ = self._project(self.means[ids], self.cov6[ids], R, t, cam,
-                                                       p.blur)
+            X = torch.index_select(self._packed, 0, ids)
+            _, u, v, a, b, c, iz, _, _ = self._project(X[:, 0:3], X[:, 3:9], R, t, cam, p.blur)
             ra, rc = 3.0 * a.sqrt(), 3.0 * c.sqrt()
             keep = (u + ra > -0.5) & (u - ra < W - 0.5) & (v + rc > -0.5) & (v - rc < H - 0.5)
-            ids, u, v, a, b, c, iz = (x[keep] for x in (ids, u, v, a, b, c, iz))
-            u, v, a, b, c = (x.to(acc) for x in (u, v, a, b, c))
-            z = (1.0 / iz).to(acc)
+            if not bool(keep.all()):
+                kk = torch.nonzero(keep).squeeze(1)
+                ids, u, v, a, b, c, iz, X = (torch.index_select(x, 0, kk)
+                                             for x in (ids, u, v, a, b, c, iz, X))
+            z = 1.0 / iz
             det = (a * c - b * b).clamp_min(1e-12)
-            o = self.opacity[ids].to(acc)
+            o = X[:, 9]
             # bins of a fixed log-depth width on a fixed grid (so that a bin boundary does not
-            # move with the pose), doubled until the depth range fits max_bins
+            # move with the pose), doubled until they fit max_bins, over ``depth_range`` (the
+            # masked Gaussians' depths); what lies nearer is one bin in front, what lies
+            # farther one bin behind (their order does not matter to the masked ones)
             width = p.depth_bin
             lz = torch.log(z)
-            lo = float(lz.min()) if z.numel() else math.log(near)
-            hi = float(lz.max()) if z.numel() else math.log(far)
-            while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins:
+            if depth_range is not None:
+                lo, hi = (math.log(max(d, near)) for d in depth_range)
+            else:
+                lo = float(lz.min()) if z.numel() else math.log(near)
+                hi = float(lz.max()) if z.numel() else math.log(far)
+            while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins - 2:
                 width *= 2.0
-            lz0 = math.floor(lo / width) * width
-            B = int(math.floor(hi / width) - math.floor(lo / width) + 1)
+            lz0 = (math.floor(lo / width) - 1) * width       # bin 0: everything nearer
+            B = int(math.floor(hi / width) - math.floor(lo / width) + 3)
             scale = 1.0 / width
-            bins = ((lz - lz0) * scale).long().clamp(0, B - 1)
+            bins = torch.floor((lz - lz0) * scale).long().clamp(0, B - 1)
             level = _level(a, c, p)
-            col = self.colors[ids].to(acc)
-            per_g = torch.cat([z[:, None], (z * z)[:, None], col], dim=1)   # moments per tau
+            per_g = torch.cat([z[:, None], (z * z)[:, None], X[:, 10:13]], dim=1)  # moments per tau
             total = torch.zeros(B, 7, H, W, dtype=acc, device=dev)
 
             def scatter(rows, tau, tau2, g, n):
@@ -192,14 +198,20 @@ class FootprintModel:
                 return torch.zeros(n, 7, dtype=acc, device=dev).index_add_(0, rows, feat)
             # point samples of the small splats: tau2 = 2 tau there (T^2 at a pixel), added
             # after the scatter
-            sel = torch.nonzero(level == 0).squeeze(1)
-            if sel.numel():
-                rows, alpha = _samples(u[sel], v[sel], a[sel], b[sel], c[sel], det[sel], o[sel],
-                                       torch.ones_like(u[sel]), W, H)
+            small = level == 0
+            if bool(small.all()):
+                sub = (u, v, a, b, c, det, o, bins, per_g)
+            else:
+                sel = torch.nonzero(small).squeeze(1)
+                sub = tuple(torch.index_select(x, 0, sel) for x in (u, v, a, b, c, det, o, bins,
+                                                                     per_g))
+            if sub[0].numel():
+                us, vs, as_, bs, cs, ds, os_, bins_s, pg = sub
+                rows, alpha = _samples(us, vs, as_, bs, cs, ds, os_, torch.ones_like(us), W, H)
                 tau = -torch.log1p(-alpha.clamp(max=ALPHA_MAX))      # (n, 9)
-                rows = (bins[sel] * (H * W))[:, None] + rows
+                rows = (bins_s * (H * W))[:, None] + rows
                 # per-Gaussian moments times the per-sample tau: (n, 9, 6) -> scatter
-                feat = torch.cat([torch.ones_like(per_g[sel][:, :1]), per_g[sel]], dim=1)
+                feat = torch.cat([torch.ones_like(pg[:, :1]), pg], dim=1)
                 feat = (tau[:, :, None] * feat[:, None, :]).reshape(-1, 6)
                 vol0 = torch.zeros(B * H * W, 6, dtype=acc, device=dev).index_add_(
                     0, rows.reshape(-1), feat).view(B, H, W, 6).permute(0, 3, 1, 2)
@@ -209,12 +221,15 @@ class FootprintModel:
             mass = o * (2.0 * math.pi) * det.sqrt()          # sum_p alpha
             # sum_p alpha (2 - alpha): E[(1 - alpha)^2] = 1 - E[alpha (2 - alpha)] over a cell
             mass_sq = 2.0 * mass - o * o * math.pi * det.sqrt()
-            for L in range(1, p.levels):
+            coarse = None   # levels >= 1, summed top-down with one 2x upsample per step
+            for L in range(p.levels - 1, 0, -1):
+                WL, HL = -(-W // 2 ** L), -(-H // 2 ** L)
                 sel = torch.nonzero(level == L).squeeze(1)
                 if sel.numel() == 0:
+                    if coarse is not None:
+                        coarse = _up2(coarse, HL, WL)
                     continue
                 s = float(2 ** L)
-                WL, HL = -(-W // 2 ** L), -(-H // 2 ** L)
                 uL = (u[sel] + 0.5) / s - 0.5
                 vL = (v[sel] + 0.5) / s - 0.5
                 x0, y0 = torch.floor(uL), torch.floor(vL)
@@ -234,9 +249,9 @@ class FootprintModel:
                 volL = scatter(torch.cat(rows), torch.cat(taus), torch.cat(tau2s), sel.repeat(4),
                                B * HL * WL)
                 volL = volL.view(B, HL, WL, 7).permute(0, 3, 1, 2)        # (B, 7, HL, WL)
-                volL = F.interpolate(volL, size=(HL * 2 ** L, WL * 2 ** L), mode='bilinear',
-                                     align_corners=False)[:, :, :H, :W]
-                total += volL
+                coarse = volL if coarse is None else _up2(coarse, HL, WL) + volL
+            if coarse is not None:
+                total += _up2(coarse, H, W)
             # (B, HW, 7): tau (E[T]), tau2 (E[T^2]), tau z, tau z^2, tau c
             vol = total.reshape(B, 7, H * W).permute(0, 2, 1)
             tb, tb2 = vol[..., 0], vol[..., 1]
@@ -284,7 +299,6 @@ class FootprintModel:
         R, t = T[:3, :3], T[:3, 3]
         idx = torch.as_tensor(np.asarray(ids, dtype=np.int64), device=dev)
         M = idx.numel()
-        buf = self.buffer(R, t, camera, near, far, background)
         W, H = camera.width, camera.height
         Hout = torch.zeros(M, 3, 3, dtype=dt, device=dev)
         with torch.no_grad():
@@ -292,7 +306,10 @@ class FootprintModel:
             front = torch.nonzero((z_all > near) & (z_all < far)
                                   & (self.opacity[idx] >= ALPHA_MIN)).squeeze(1)
         if front.numel() == 0:
-            return Hout + 0.0 * T.sum(), {'visible': 0, 'rendered': buf['rendered']}
+            return Hout + 0.0 * T.sum(), {'visible': 0, 'rendered': 0}
+        zf = z_all[front]
+        buf = self.buffer(R, t, camera, near, far, background,
+                          depth_range=(float(zf.min()), float(zf.max())))
         k = idx[front]
         pc, u, v, a, b, c, iz, tx, ty = self._project(self.means[k], self.cov6[k], R, t, camera,
                                                       p.blur)
@@ -354,7 +371,8 @@ class FootprintModel:
         HW = H * W
         with torch.no_grad():
             zi = z.detach()
-            bins = ((torch.log(zi) - buf['lz0']) * buf['scale']).long().clamp(0, buf['bins'] - 1)
+            bins = torch.floor((torch.log(zi) - buf['lz0']) * buf['scale']).long().clamp(
+                0, buf['bins'] - 1)
             level = _level(a.detach(), c.detach(), p)
             small = level == 0
             sig = (0.5 * (a + c)).detach().sqrt()
@@ -366,8 +384,8 @@ class FootprintModel:
             valid = alpha > 0
             g = torch.arange(n, device=z.device).repeat_interleave(9)
             vr = bins[g] * HW + rows
-            V = buf['vol'][vr]                               # (9n, 14)
-            P = buf['pix'][rows]
+            V = torch.index_select(buf['vol'], 0, vr)        # (9n, 14)
+            P = torch.index_select(buf['pix'], 0, rows)
             lam, lam2, tb, tb2, tz, tz2 = V[:, :6].unbind(1)
             tc = V[:, 6:9]
             A_after, U_after, C_after = V[:, 9], V[:, 10], V[:, 11:14]
@@ -429,6 +447,13 @@ class FootprintModel:
             K_grad = mean(w_grad, T2 * contrast)
             K_dir = mean(w_dir, T2 * direct)
         return K_grad, K_dir
+
+
+def _up2(x, h, w):
+    """Bilinear 2x upsampling of (B, C, h', w') onto the next finer level (h, w) (pixel-centre
+    convention, as the scatter's)."""
+    return torch.nn.functional.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]),
+                                           mode='bilinear', align_corners=False)[..., :h, :w]
 
 
 def _level(a, c, params):

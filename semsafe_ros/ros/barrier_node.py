@@ -84,6 +84,10 @@ class BarrierNode(Node):
                                           'h_p evaluation rate', 0.1, 50.0)
         P['perception.info_threshold'] = declare(self, 'perception.info_threshold', 0.05,
                                                  'I_c: h_p = I - I_c', -1e6, 1e6)
+        from ..perception.utility import PerceptionParams
+        P['perception.model'] = declare(self, 'perception.model', PerceptionParams().model,
+                                        'information model of I: footprint (closed form, '
+                                        'fast) or exact (the pair renderer)')
         P['perception.max_age'] = declare(self, 'perception.max_age', 2.0, 'h_p older than '
                                           'this is not sent (perception_active = 0) [s]',
                                           0.05, 60.0)
@@ -228,7 +232,8 @@ class BarrierNode(Node):
             return PerceptionUtility(
                 gmap, mount=CameraMount(matrix=self.mount_T),
                 params=PerceptionParams(info_threshold=self._p['perception.info_threshold'],
-                                        opacity_min=self._p['opacity_min']),
+                                        opacity_min=self._p['opacity_min'],
+                                        model=self._p['perception.model']),
                 min_rho_fn=barrier.min_rho)
         except ValueError as e:
             self.log('error', 'perception', f'perception off for this map: {e}')
