@@ -193,14 +193,14 @@ def _band_moments(bp, noise: SensorNoise, bg, cz: torch.Tensor) -> torch.Tensor:
         gamma = wt * wA * wA
     alpha2 = alpha2 * scale * scale
     xx, xy, yy = dx * dx, dx * dy, dy * dy
-    hi = torch.stack([xx, xy, yy, xx * dx, xx * dy, yy * dx, yy * dy,
-                      xx * xx, xx * xy, xx * yy, yy * xy, yy * yy], 0)
-    rows = [hi * alpha2]
+    ax, ay = alpha2 * xx, alpha2 * yy       # the 12 monomials m_i m_j, weighted, one stack
+    rows = [ax, alpha2 * xy, ay, ax * dx, ax * dy, ay * dx, ay * dy,
+            ax * xx, ax * xy, ax * yy, ay * xy, ay * yy]
     if beta is None:
-        rows.append(torch.zeros(len(_M_LO) + 1, a.shape[0], dtype=dt, device=a.device))
+        rows += [torch.zeros_like(a)] * (len(_M_LO) + 1)
     else:
-        rows += [torch.stack([dx, dy, xx, xy, yy], 0) * beta, gamma[None]]
-    return torch.cat(rows, 0)
+        rows += [beta * dx, beta * dy, beta * xx, beta * xy, beta * yy, gamma]
+    return torch.stack(rows, 0)
 
 
 # Per-Gaussian math below runs on (..., K) tensors, K last: every op is then one contiguous,
