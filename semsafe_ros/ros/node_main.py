@@ -30,7 +30,14 @@ def run_node(node_cls, args=None) -> int:
         pass
     except Exception as e:  # bad parameters or files at start-up: one clear line, exit 1
         from rclpy.exceptions import InvalidParameterValueException
-        if not isinstance(e, (ValueError, FileNotFoundError, InvalidParameterValueException)):
+        if not rclpy.ok():
+            # Ctrl-C or SIGTERM tore the context down under the constructor or a callback
+            # (a publisher or timer made on, or used through, a dead context raises): that
+            # is the stop that was asked for, not a failure of the node.
+            print(f'{getattr(node_cls, "node_name", node_cls.__name__)}: stopped during '
+                  f'{"start-up" if node is None else "a callback"} ({type(e).__name__}: {e})',
+                  file=sys.stderr)
+        elif not isinstance(e, (ValueError, FileNotFoundError, InvalidParameterValueException)):
             if not isinstance(executor, MultiThreadedExecutor):
                 raise
             # the threaded exit below skips the interpreter's own report: print it here
