@@ -4,8 +4,13 @@ For a robot pose (x, y, z, yaw) and a nominal path:
 
 1. the masked set G_Omega (:mod:`.mask`) of obstacle Gaussians near the path;
 2. the Fisher information H_i(pose) (3x3 block of each masked mean) that an
-   RGB-D view from the camera on the robot would carry, from the renderer's
-   information model (:func:`semsafe_ros.render.information.position_information`),
+   RGB-D view from the camera on the robot would carry, by one of two models
+   (``PerceptionParams.model``): ``'footprint'`` (default), the closed-form
+   per-Gaussian integral of the renderer's per-pixel terms with a scattered
+   occlusion buffer (:mod:`semsafe_ros.render.footprint`; docs/perception.md
+   measures its agreement: I within ~10 % on the plant, rank correlation of I
+   across poses 0.93-0.99, the same I_c), or ``'exact'``, the renderer's
+   information model (:func:`semsafe_ros.render.information.position_information`)
    rendered at low resolution from only the Gaussians whose pixel footprint
    meets a masked one's (its occluders and what lies behind it), which gives
    the same H as rendering the whole map (:meth:`PerceptionUtility.view_set`);
@@ -15,12 +20,12 @@ For a robot pose (x, y, z, yaw) and a nominal path:
    information the mapper accumulates (and :meth:`PerceptionUtility.observe`
    adds after an executed view, through the same function), lambda the same
    regulariser as ``PositionUncertainty.reg``;
-4. h_p = I - I_c and its gradient w.r.t. (x, y, z, yaw): by default central
-   differences with steps of a few rendered pixels (the gradient of I box-
-   smoothed over that step), or autograd through the renderer and the pose
-   chain (:mod:`.pose`), the pointwise derivative.
+4. h_p = I - I_c and its gradient w.r.t. (x, y, z, yaw): ``gradient='auto'``
+   takes the model's own: autograd through the closed form for 'footprint' (it
+   has no pixel ripple), central differences over a few rendered pixels for
+   'exact' (below); 'fd' / 'autograd' force one.
 
-Why the smoothed gradient is the default: I is a sum over pixels of sampled
+Why the exact model's default is the smoothed gradient: I is a sum over pixels of sampled
 splat footprints, so at 80x60 it carries a ripple with a period of one pixel
 (about 0.015 rad of yaw). The pointwise derivative of that ripple is much
 larger than the trend a controller should follow: on a 3 m wall of 1200
