@@ -466,9 +466,10 @@ class GaussianFusion:
 
     def _view_snapshot(self, camera, T):
         """What the information model needs of this view, copied (the worker reads only
-        this): the confirmed fused Gaussians and prior Gaussians that can be in view, with
-        their voxel keys / prior ids to add the result to."""
-        none = (None,) * 7
+        this): the confirmed fused Gaussians and prior Gaussians that can be in view (prior
+        first), with their voxel keys / prior ids to add the result to. Built here, not in
+        the worker: the mapping thread has the spare time."""
+        none = (None,) * 6
         try:
             from semsafe_ros.render.information import SensorNoise
         except ImportError:
@@ -486,25 +487,23 @@ class GaussianFusion:
         conf = np.nonzero(self.s['hits'] >= p.min_observations)[0]
         rows = conf[self._in_view(self.s['mean'][conf], 3.0 * p.voxel_size, camera, T)]
         state = {k: v[rows] for k, v in self.s.items() if k != 'info'}
-        prior_view, pids = None, np.zeros(0, np.int64)
+        view = self._build(state)  # tangent sigmas are capped at one voxel
+        pids = np.zeros(0, np.int64)
         if self.prior is not None and len(self.prior):
             prow = self._in_view(self.prior.means, 3.0 * self.prior.scales.max(axis=1), camera, T)
-            prior_view, pids = self.prior.subset(prow), self._prior_ids[prow]
-        if len(rows) + len(pids) == 0:
+            view, pids = self.prior.subset(prow).concatenate(view), self._prior_ids[prow]
+        if len(view) == 0:
             return none
-        return state, prior_view, cam, T, noise, state['keys'], pids
+        return view, cam, T, noise, state['keys'], pids
 
-    def _view_information(self, state, prior_view, cam, T, noise, keys=None, pids=None):
-        """H_i of the snapshot's Gaussians (prior ones first); runs in the worker thread.
+    def _view_information(self, view, cam, T, noise, keys=None, pids=None):
+        """H_i of the snapshot's Gaussians; runs in the worker thread with ``info_async``.
         Returns (H, seconds) plus the keys and ids passed through."""
-        if state is None:
+        if view is None:
             return None, 0.0, keys, pids
         t0 = time.perf_counter()
         import torch
         from semsafe_ros.render.information import position_information
-        view = self._build(state)  # tangent sigmas are capped at one voxel
-        if prior_view is not None:
-            view = prior_view.concatenate(view)
         n_threads = torch.get_num_threads()
         if self.params.torch_threads > 0:
             torch.set_num_threads(int(self.params.torch_threads))
