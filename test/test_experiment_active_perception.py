@@ -141,3 +141,16 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     assert 'goal time [s]' in table and 'caap' in table and 'Targets' in table
     for fig in summary['figures']:
         assert (out / fig).stat().st_size > 1000
+
+
+def test_a_failing_perception_evaluation_is_no_row_not_a_crash(monkeypatch):
+    from semsafe_ros.perception import utility
+
+    def broken(self, *a, **k):
+        raise ValueError('nominal path has non-finite waypoints')
+    monkeypatch.setattr(utility.PerceptionUtility, 'evaluate', broken)
+    s = ap.Settings.quick(steps=9)
+    tr = ap.run_trial(s, 'room', 0, 'ours')
+    assert tr.summary['perception_errors'] >= 1
+    assert tr.summary['perception_rows'] == 0 and len(tr.h_s) == 9
+    assert not tr.collided

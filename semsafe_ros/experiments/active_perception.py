@@ -327,7 +327,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
-    failures, goal_t, row = 0, math.inf, None
+    failures, goal_t, row, perception_errors = 0, math.inf, None, 0
     sigma = normalised_uncertainty(maps.gmap, maps.unc)
     for k in range(s.steps):
         x = world.x
@@ -343,7 +343,14 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         bv = maps.barrier.evaluate(dyn.position(x))
         if method != 'safety-only' and k % s.perception_every == 0:
             tp = time.perf_counter()
-            row = perceive(x, pose)
+            try:
+                row = perceive(x, pose)
+            except (ValueError, RuntimeError) as e:   # no row this period, the loop goes on
+                row = None
+                perception_errors += 1
+                if perception_errors == 1 and progress:
+                    progress(f'{NAME}: {kind} {seed} {method}: perception failed ({e}); '
+                             'no perception row until it succeeds')
             PMS.append(1e3 * (time.perf_counter() - tp))
         r = ctrl.step(x, u_ref, bv, perception=row)
         failures += int(not r.ok)
@@ -371,6 +378,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                nominal.planner.replans, np.array(PMS), np.array(MMS),
                time.perf_counter() - t_wall, len(maps.gmap), dropped)
     tr.summary = summarise_trial(tr)
+    tr.summary['perception_errors'] = perception_errors
     if method == 'ours':
         tr.summary['perception_model'] = model_kw.get('model', 'exact')
     if progress:
