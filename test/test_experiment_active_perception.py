@@ -1,4 +1,4 @@
-"""`semsafe experiment active-perception`: the partly known scene, one trial per method, the table."""
+"""`semsafe experiment active-perception`: the partly known scene, the trials, the table."""
 import json
 import math
 

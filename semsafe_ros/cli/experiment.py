@@ -7,7 +7,8 @@ def add_parser(sub):
                                    'in-process simulator against its baselines; writes table.md, '
                                    'results.json and PNG figures to --out. Experiments: '
                                    'safety-table, semantic, ackermann.')
-    p.add_argument('name', help='experiment name (safety-table, semantic, ackermann, active-perception)')
+    p.add_argument('name', help='experiment name (safety-table, semantic, ackermann, '
+                                'active-perception)')
     p.add_argument('--trials', type=int, default=None,
                    help='trials per scene and method (default: the setting\'s own)')
     p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')

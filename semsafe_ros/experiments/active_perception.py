@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 
@@ -533,8 +533,8 @@ def _target(label, ours, other, need):
         return (f'{label}: ours {ours:.1f} s, the other\'s median run did not reach the goal '
                 '(met, but no ratio to report)')
     if not math.isfinite(ours):
-        return f'{label}: ours did not reach the goal in the median run, the other in {other:.1f} s ' \
-               '(not met)'
+        return (f'{label}: ours did not reach the goal in the median run, the other in '
+                f'{other:.1f} s (not met)')
     cut = 1.0 - ours / other
     change = f'{100 * cut:.0f}% shorter' if cut >= 0 else f'{-100 * cut:.0f}% longer'
     return (f'{label}: {change} ({ours:.1f} s against {other:.1f} s; target '

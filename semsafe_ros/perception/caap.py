@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -233,7 +232,7 @@ class _BucketGrid:
         self._nx = int(ij[:, 0].max()) + 1
 
     def near(self, centre, radius: float) -> np.ndarray:
-        """Indices of points within ``radius`` of ``centre`` (planar; a superset test then exact)."""
+        """Indices of the points within ``radius`` of ``centre`` (cells, then the exact test)."""
         if len(self._keys) == 0:
             return np.zeros(0, np.int64)
         c = np.asarray(centre, dtype=np.float64)[:2]
