@@ -100,6 +100,8 @@ def test_bad_input_and_empty_views():
     assert H.shape == (10, 3, 3) and float(H.abs().sum()) == 0.0 and d['visible'] == 0
     H, _ = fm.information(np.eye(4), np.zeros(0, dtype=np.int64), cam, SensorNoise())
     assert H.shape == (0, 3, 3)
+    with pytest.raises(ValueError):
+        fm.information(np.eye(4), [len(g)], cam, SensorNoise())
     bad = np.eye(4)
     bad[0, 3] = np.nan
     with pytest.raises(ValueError):

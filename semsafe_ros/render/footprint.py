@@ -5,46 +5,46 @@ The exact blocks are sums over the (pixel, Gaussian) pairs of the renderer. For 
 Gaussian i with 2D footprint ``alpha(p) = o exp(-d^T Q d / 2)`` (``d`` = pixel minus
 projected centre, ``Q = Sigma_2d^-1``) every per-pixel term is the footprint times
 factors that vary slowly across it (transmittance in front, what lies behind, the
-pixel's depth). Holding those at their value at the centre and replacing the pixel
-sum by the integral over the image plane gives, in the camera frame,
+pixel's depth). Replacing the pixel sum of the footprint part by the integral over the
+image plane gives, in the camera frame,
 
     sum_p alpha^2                      = o^2 pi sqrt(det Sigma_2d)            =: m_i
     sum_p (d alpha/dp)(d alpha/dp)^T   = m_i / 2  J^T Q J      (J: pinhole Jacobian)
+                                         + the footprint's shrinking with depth (z z)
     sum_p alpha (d alpha/dp)           = 0                      (odd in d)
 
-so that, with T_i the transmittance in front of i,
+so that
 
-    H_i = m_i T_i^2 [ 1/2 J^T Q J (|c_i - C_behind|^2 / sigma_c^2 + g_D^2 / sigma_z^2)
-                      + e_z e_z^T / (A^2 sigma_z^2) ]
+    H_i = m_i vis_i [ 1/2 K_grad J^T Q J (+ depth shrink)  +  K_dir e_z e_z^T ]
 
-``C_behind`` is the colour composited behind i (background included), ``g_D =
-(z_i - U_behind - D (1 - A_behind)) / A`` the depth derivative through alpha_i
-divided by T_i (A, D the pixel's silhouette and depth, A_behind, U_behind the
-silhouette and weighted depth behind i), and the depth terms count only where
-``A >= depth_alpha_min`` (as in the exact model). The last term is the direct
-dependence of the expected depth on z_i. Dropped: the change of Q with the mean
-(second order for small footprints), the alpha clamp and the 1/255 cut.
+with ``vis_i`` the footprint's fraction inside the image (smooth in the pose), and the
+per-pixel factors of the exact model averaged over 3 x 3 sample pixels of the footprint:
+``K_grad = E[T^2 (|c_i - C_behind|^2 / sigma_c^2 + g_D^2 / sigma_z^2)]`` (weights alpha^2 q,
+where the alpha gradient lives), ``K_dir = E[T^2 / (A^2 sigma_z^2)]`` on depth pixels
+(weights alpha^2). ``C_behind`` is the colour composited behind i (background
+included), ``g_D = (z_i - U_behind - D (1 - A_behind)) / A`` the depth derivative
+through alpha_i divided by T_i (A, D the pixel's silhouette and depth), and the depth
+terms count only where ``A >= depth_alpha_min`` (as in the exact model). Dropped: the
+change of Q with the lateral position, the alpha clamp and the 1/255 cut.
 
-T_i, A, D and the behind-terms come from a **footprint buffer**, a low-resolution
-volume (render pixels x log-spaced depth bins) into which every Gaussian in the
-frustum scatters its footprint-integrated optical depth ``-log(1 - alpha)``
-(bilinear in the image), with the optical-depth-weighted first and second depth
-moments and colour. Compositing the bins front to back gives per pixel the
-transmittance in front of each bin and the silhouette, depth and colour behind
-it; inside its own bin a Gaussian sees the fraction ``Phi((z_i - mean) / std)`` of
-the bin's optical depth (its depth order among the bin's Gaussians, smooth). The
-buffer is built without a gradient (a few scatter ops over all Gaussians in view);
-the masked Gaussians' own terms, their lookups in the buffer and the soft image
-border are differentiable w.r.t. the camera pose, so autograd gives a smooth
-pointwise pose gradient (no pixel-sampling ripple: the integral has none). What
-the gradient does not see is occluders moving in the image (the buffer is held
-fixed under the derivative).
+T, A, D and the behind-terms come from a **footprint buffer**: a volume of render
+pixels x log-depth bins into which every Gaussian in the frustum scatters its optical
+depth -log(1 - alpha) (splats of about a pixel: their exact alpha at their 3 x 3 nearest
+pixel centres, the renderer's own samples; larger ones bilinearly at the pyramid level
+matching their footprint), the optical depth of T^2, and the optical-depth-weighted
+depth, depth^2 and colour. Compositing the bins front to back gives per pixel the
+transmittance in front of each bin and the silhouette, depth and colour behind it;
+inside its own bin a Gaussian (its own scatter removed) sees the fraction
+``Phi((z_i - mean) / std)`` of its bin-mates' optical depth in front of it (the
+renderer sorts by centre depth; ties in any order). The buffer is built without a
+gradient and the factors K are held fixed under the derivative; the footprint geometry
+and the image border are differentiable w.r.t. the camera pose, so autograd gives a
+pointwise pose gradient without the exact model's pixel-sampling ripple.
 
 docs/perception.md measures the approximation against the exact blocks.
 """
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -297,7 +297,10 @@ class FootprintModel:
         dev, dt = self.means.device, self.means.dtype
         T = pose_tensor(cam_to_world, dt, dev)
         R, t = T[:3, :3], T[:3, 3]
-        idx = torch.as_tensor(np.asarray(ids, dtype=np.int64), device=dev)
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= len(self)):
+            raise ValueError(f'footprint information: ids out of range for {len(self)} Gaussians')
+        idx = torch.as_tensor(ids, device=dev)
         M = idx.numel()
         W, H = camera.width, camera.height
         Hout = torch.zeros(M, 3, 3, dtype=dt, device=dev)
@@ -465,18 +468,13 @@ def _level(a, c, params):
         else torch.zeros_like(L)
 
 
-def _samples(u, v, a, b, c, det, o, step, W, H, with_q=False, nearest=False):
-    """The 3 x 3 pixel centres around each projected centre (spaced by ``step`` px), or with
-    ``nearest`` the 2 x 2 nearest ones: flat pixel index (n, 9 or 4), the splat's alpha
-    there (0 off the image or below 1/255) and, with ``with_q``, the Mahalanobis q there."""
-    if nearest:
-        off = torch.tensor([0.0, 1.0], dtype=u.dtype, device=u.device)
-        px = torch.floor(u)[:, None] + off.repeat(2)[None, :]
-        py = torch.floor(v)[:, None] + off.repeat_interleave(2)[None, :]
-    else:
-        off = torch.tensor([-1.0, 0.0, 1.0], dtype=u.dtype, device=u.device)
-        px = torch.round(u)[:, None] + off.repeat(3)[None, :] * step[:, None]   # (n, 9)
-        py = torch.round(v)[:, None] + off.repeat_interleave(3)[None, :] * step[:, None]
+def _samples(u, v, a, b, c, det, o, step, W, H, with_q=False):
+    """The 3 x 3 pixel centres around each projected centre (spaced by ``step`` px): flat
+    pixel index (n, 9), the splat's alpha there (0 off the image or below 1/255) and, with
+    ``with_q``, the Mahalanobis q there."""
+    off = torch.tensor([-1.0, 0.0, 1.0], dtype=u.dtype, device=u.device)
+    px = torch.round(u)[:, None] + off.repeat(3)[None, :] * step[:, None]   # (n, 9)
+    py = torch.round(v)[:, None] + off.repeat_interleave(3)[None, :] * step[:, None]
     ex, ey = px - u[:, None], py - v[:, None]
     q = ((c / det)[:, None] * ex * ex - 2.0 * (b / det)[:, None] * ex * ey
          + (a / det)[:, None] * ey * ey)
