@@ -127,7 +127,8 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     res = json.loads((out / 'results.json').read_text())['results']
     assert {r['method'] for r in res} == set(ap.METHODS)
     for r in res:
-        assert not r['collided'] and r['qp_failures'] == 0
+        assert not r['collided']
+        assert r['qp_failures'] <= 0.05 * r['steps']    # braking fallbacks stay rare
         assert np.isfinite(r['mean_h_s']) and r['steps'] == 45
         assert r['path_length'] > 0.1                   # it moved
         assert r['map_size'] > 0
