@@ -142,7 +142,8 @@ class FootprintModel:
         return pc, u, v, a, b, c, iz, tx, ty
 
     # ---- the footprint buffer -----------------------------------------------------
-    def buffer(self, R, t, cam: PinholeCamera, near, far, background=None, depth_range=None):
+    def buffer(self, R, t, cam: PinholeCamera, near, far, background=None, depth_range=None,
+               needed=None):
         """Composited footprint volume for one view (no gradient).
 
         A splat whose footprint is about a pixel (sigma <= ``point_sigma``) scatters its
@@ -151,7 +152,10 @@ class FootprintModel:
         renderer's sub-pixel splats leave holes that E[T] must see). A larger splat
         scatters bilinearly at the pyramid level whose cell matches its footprint (level
         L: cells of 2^L px), so it covers its area; the levels are upsampled to pixels and
-        summed (optical depth and its moments add)."""
+        summed (optical depth and its moments add).
+
+        ``needed``: optional (H * W,) bool of the pixels that will be read; a small splat
+        none of whose samples lands on one is skipped (the values there are unchanged)."""
         p = self.params
         W, H = cam.width, cam.height
         dev = self.means.device
@@ -169,6 +173,15 @@ class FootprintModel:
                 kk = torch.nonzero(keep).squeeze(1)
                 ids, u, v, a, b, c, iz, X = (torch.index_select(x, 0, kk)
                                              for x in (ids, u, v, a, b, c, iz, X))
+            if needed is not None:   # a small splat's samples: the 3 x 3 around round(u, v)
+                near_px = torch.nn.functional.max_pool2d(
+                    needed.view(1, 1, H, W).to(acc), 3, stride=1, padding=1).view(-1) > 0
+                cpx = (torch.round(v).clamp(0, H - 1) * W + torch.round(u).clamp(0, W - 1)).long()
+                keep = near_px[cpx] | (_level(a, c, p) > 0)
+                if not bool(keep.all()):
+                    kk = torch.nonzero(keep).squeeze(1)
+                    ids, u, v, a, b, c, iz, X = (torch.index_select(x, 0, kk)
+                                                 for x in (ids, u, v, a, b, c, iz, X))
             z = 1.0 / iz
             det = (a * c - b * b).clamp_min(1e-12)
             o = X[:, 9]
@@ -252,8 +265,17 @@ class FootprintModel:
                 coarse = volL if coarse is None else _up2(coarse, HL, WL) + volL
             if coarse is not None:
                 total += _up2(coarse, H, W)
-            # (B, HW, 7): tau (E[T]), tau2 (E[T^2]), tau z, tau z^2, tau c
-            vol = total.reshape(B, 7, H * W).permute(0, 2, 1)
+            # (B, P, 7): tau (E[T]), tau2 (E[T^2]), tau z, tau z^2, tau c, composited only at
+            # the P pixels that are read
+            if needed is not None:
+                cols = torch.nonzero(needed).squeeze(1)
+                compact = torch.zeros(H * W, dtype=torch.long, device=dev)
+                compact[cols] = torch.arange(cols.numel(), device=dev)
+                vol = torch.index_select(total.reshape(B, 7, H * W), 2, cols).permute(0, 2, 1)
+            else:
+                compact = torch.arange(H * W, device=dev)
+                vol = total.reshape(B, 7, H * W).permute(0, 2, 1)
+            npix = vol.shape[1]
             tb, tb2 = vol[..., 0], vol[..., 1]
             has = tb > 1e-12
             tsafe = torch.where(has, tb, torch.ones_like(tb))
@@ -281,10 +303,10 @@ class FootprintModel:
             # one row per (bin, pixel): lam, lam2, tau, tau2, tau z, tau z^2, tau c (3),
             # A_behind, U_behind, C_behind (3)
             vol = torch.cat([lam[..., None], lam2[..., None], vol, A_b[..., None],
-                             U_b[..., None], C_b], dim=-1).reshape(B * H * W, -1).to(dt)
-            pix = torch.stack([A, U], dim=1).to(dt)          # (H W, 2): silhouette, sum w z
+                             U_b[..., None], C_b], dim=-1).reshape(B * npix, -1).to(dt)
+            pix = torch.stack([A, U], dim=1).to(dt)          # (P, 2): silhouette, sum w z
         return {'vol': vol, 'pix': pix, 'lz0': lz0, 'scale': scale, 'bins': B,
-                'rendered': int(ids.numel())}
+                'compact': compact, 'npix': npix, 'rendered': int(ids.numel())}
 
     # ---- the closed-form blocks -----------------------------------------------------
     def information(self, cam_to_world, ids, camera: PinholeCamera, noise, near=0.05, far=50.0,
@@ -310,15 +332,22 @@ class FootprintModel:
                                   & (self.opacity[idx] >= ALPHA_MIN)).squeeze(1)
         if front.numel() == 0:
             return Hout + 0.0 * T.sum(), {'visible': 0, 'rendered': 0}
-        zf = z_all[front]
-        buf = self.buffer(R, t, camera, near, far, background,
-                          depth_range=(float(zf.min()), float(zf.max())))
         k = idx[front]
         pc, u, v, a, b, c, iz, tx, ty = self._project(self.means[k], self.cov6[k], R, t, camera,
                                                       p.blur)
         z = pc[:, 2]
         det = (a * c - b * b).clamp_min(1e-12)
         o = self.opacity[k]
+        with torch.no_grad():   # the pixels the masked Gaussians' samples read
+            rows, al = _samples(u.detach(), v.detach(), a.detach(), b.detach(), c.detach(),
+                                det.detach(), o, _sample_step(a.detach(), c.detach(), p), W, H)
+            needed = torch.zeros(W * H, dtype=torch.bool, device=dev)
+            needed[rows[al > 0]] = True
+            zf = z.detach()
+        if not bool(needed.any()):   # no sample of a masked Gaussian lands in the image
+            return Hout + 0.0 * T.sum(), {'visible': 0, 'rendered': 0}
+        buf = self.buffer(R, t, camera, near, far, background,
+                          depth_range=(float(zf.min()), float(zf.max())), needed=needed)
         mass2 = o * o * math.pi * det.sqrt()                # sum_p alpha^2
         # visible fraction of the footprint (alpha^2 has covariance Sigma_2d / 2)
         su = (0.5 * a + p.edge_px ** 2).sqrt()
@@ -371,22 +400,21 @@ class FootprintModel:
         p = self.params
         W, H = camera.width, camera.height
         dt = z.dtype
-        HW = H * W
         with torch.no_grad():
             zi = z.detach()
             bins = torch.floor((torch.log(zi) - buf['lz0']) * buf['scale']).long().clamp(
                 0, buf['bins'] - 1)
             level = _level(a.detach(), c.detach(), p)
             small = level == 0
-            sig = (0.5 * (a + c)).detach().sqrt()
-            step = torch.where(small, torch.ones_like(sig), torch.round(sig).clamp_min(1.0))
+            step = _sample_step(a.detach(), c.detach(), p)
             rows, alpha, d2 = _samples(u.detach(), v.detach(), a.detach(), b.detach(), c.detach(),
                                        det.detach(), o, step, W, H, with_q=True)
             rows, alpha, d2 = rows.reshape(-1), alpha.reshape(-1), d2.reshape(-1)
             n = zi.numel()
             valid = alpha > 0
             g = torch.arange(n, device=z.device).repeat_interleave(9)
-            vr = bins[g] * HW + rows
+            rows = buf['compact'][rows]                      # pixel -> the buffer's column
+            vr = bins[g] * buf['npix'] + rows
             V = torch.index_select(buf['vol'], 0, vr)        # (9n, 14)
             P = torch.index_select(buf['pix'], 0, rows)
             lam, lam2, tb, tb2, tz, tz2 = V[:, :6].unbind(1)
@@ -457,6 +485,14 @@ def _up2(x, h, w):
     convention, as the scatter's)."""
     return torch.nn.functional.interpolate(x, size=(2 * x.shape[-2], 2 * x.shape[-1]),
                                            mode='bilinear', align_corners=False)[..., :h, :w]
+
+
+def _sample_step(a, c, params):
+    """Spacing [px] of a masked Gaussian's 3 x 3 samples: 1 for a small splat (the buffer's
+    own samples), about sigma for a larger one (its flank)."""
+    sig = (0.5 * (a + c)).sqrt()
+    return torch.where(_level(a, c, params) == 0, torch.ones_like(sig),
+                       torch.round(sig).clamp_min(1.0))
 
 
 def _level(a, c, params):
