@@ -19,6 +19,12 @@ the off-diagonal blocks that are dropped are worth.
 Depth pixels count only where the render is opaque enough (``SensorNoise.depth_alpha_min``):
 an RGB-D sensor returns no depth through empty space, and the normalised depth of a
 faint pixel is ill-conditioned.
+
+Speed (:func:`position_information`): the pair terms are summed per Gaussian as moments of
+the pixel offset (:func:`_band_moments`) and the per-Gaussian gradient coefficients are
+applied once (:func:`_blocks_from_moments`); pairs behind transmittance ``t_min`` (early
+termination) contribute to the sums behind the live pairs but not terms of their own, so
+the blocks are exact at ``t_min=0`` and within ~1e-8 relative at the default 1e-4.
 """
 from __future__ import annotations
 
