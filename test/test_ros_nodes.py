@@ -192,11 +192,16 @@ def test_perception_row_on(plant_map):
         s = next(cv.msg_to_barrier_state(m) for _, m in g.got['barrier_state']
                  if cv.msg_to_barrier_state(m).perception_active)
         assert math.isfinite(s.h_p) and np.all(np.isfinite(s.grad_p))
-        for j in range(10):
-            g.publish('odom', odom_msg(-0.7, 0.0, 0.0, 0.0, 0.2, 10 + (k + j) / 30))
+        def used():
+            return any(_qp(m)['stop'] == 0 and _qp(m)['h_p'] != 0.0 for _, m in g.got['cbf_qp/state'])
+        # keep the robot's odometry fresh until the controller has run a QP with the row (a
+        # loaded machine can hold the barrier node in a perception update for seconds)
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 30 and not used():
+            g.publish('odom', odom_msg(-0.7, 0.0, 0.0, 0.0, 0.2, 10 + k / 30))
+            k += 1
             time.sleep(1 / 30)
-        qps = [_qp(m) for _, m in g.got['cbf_qp/state'] if _qp(m)['stop'] == 0]
-        assert qps and any(q['h_p'] != 0.0 for q in qps)
+        assert used(), 'the controller never ran a QP with the perception row'
     finally:
         g.close()
 
