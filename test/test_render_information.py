@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from semsafe_ros.render import PinholeCamera, look_at, render, render_map
+from semsafe_ros.render import PinholeCamera, look_at, map_tensors, render, render_map
 from semsafe_ros.render.information import (SensorNoise, information_utility,
                                             position_information, visibility)
 from semsafe_ros.render.synthetic import plane_map, room_map
@@ -224,3 +224,23 @@ def test_early_termination_changes_blocks_negligibly():
     assert err.max() < 1e-6 * norm.max()
     front = np.arange(len(layers[0]))
     assert np.allclose(H[front], H_all[front], rtol=1e-9, atol=1e-9 * norm.max())
+
+
+def test_band_threads_give_the_same_blocks():
+    # threads=2 cuts the view into row bands processed by two Python threads: the same
+    # blocks up to summation order
+    room = room_map(target_gaussians=4_000)
+    cam = PinholeCamera.primesense(80, 60)
+    T = look_at([0.5, 0.5, 1.5], [4.0, 3.5, 1.0], up=[0, 0, 1])
+    H1 = position_information(room, cam, T, dtype=torch.float64)
+    H2 = position_information(room, cam, T, dtype=torch.float64, threads=2)
+    assert np.abs(H1).max() > 0
+    assert np.allclose(H2, H1, rtol=1e-9, atol=1e-10 * np.abs(H1).max())   # float64 rounding
+    # and a band split really happened: the bands cover the image between them
+    from semsafe_ros.render.splat import project, row_bands
+    ts = map_tensors(room, 'cpu', torch.float64)
+    proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'], cam, T)
+    box = proj.box
+    total = int(((box[:, 1] - box[:, 0] + 1) * (box[:, 3] - box[:, 2] + 1)).sum())
+    bands = row_bands(proj, total // 2 + 1)
+    assert len(bands) >= 2 and bands[0][0] == 0 and bands[-1][1] == cam.height

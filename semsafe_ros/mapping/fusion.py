@@ -86,6 +86,10 @@ class FusionParams:
     # H_i of a view computed in a worker thread while the next frame is fused (the pipeline
     # uses the second core; the result is the same as computing it in line).
     info_async: bool = True
+    # Python threads for the row bands of one view's information (position_information's
+    # ``threads``). 2 helps in line (12.3 -> 13.7 frames/s on ICL), but with info_async the
+    # worker and the mapping thread already fill the 2 cores (15.0 -> 12.6 frames/s).
+    info_threads: int = 1
 
     def __post_init__(self):
         if not self.voxel_size > 0:
@@ -508,7 +512,9 @@ class GaussianFusion:
         if self.params.torch_threads > 0:
             torch.set_num_threads(int(self.params.torch_threads))
         try:
-            H = np.asarray(position_information(view, cam, T, noise), dtype=np.float64)
+            H = np.asarray(position_information(view, cam, T, noise,
+                                                threads=max(int(self.params.info_threads), 1)),
+                           dtype=np.float64)
         finally:
             if self.params.torch_threads > 0:
                 torch.set_num_threads(n_threads)

@@ -341,13 +341,16 @@ def fisher_from_jacobian(mj: MeanJacobian, n: int, num_pixels: int,
 def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
                          noise: SensorNoise = SensorNoise(), ids=None, differentiable=False,
                          device=None, dtype=torch.float32, near=0.05, far=50.0, background=None,
-                         max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN, **kw):
+                         max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN, threads=1, **kw):
     """Per-Gaussian Fisher blocks of the means for one RGB-D view, (N, 3, 3).
 
     ``gmap_or_tensors``: a GaussianMap, or a dict of render tensors (``map_tensors``).
     ``ids``: optional index array; then only those rows are returned (M, 3, 3), in that order.
     Returns numpy float64 by default; with ``differentiable=True`` a torch tensor carrying a
     gradient w.r.t. ``cam_to_world`` (pass a torch pose with requires_grad) and the map tensors.
+    ``threads`` > 1 (not with ``differentiable``): the image is cut into at least that many
+    row bands, processed by that many Python threads (torch kernels release the GIL; no
+    OpenMP pool that spins on busy cores); the same blocks up to summation order.
     """
     ts, n = _tensors(gmap_or_tensors, device, dtype)
     n = ts['means'].shape[0] if n is None else n
@@ -359,12 +362,20 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
                        camera, cam_to_world, near, far, **kw)
         cz = torch.cat([proj.colors.T, proj.pc[:, 2][None]], 0)      # (4, K)
         E = torch.zeros(NUM_MOMENTS, proj.ids.shape[0], dtype=dt, device=dev)
+
+        def band(rows):
+            bp = band_pairs(proj, rows[0], rows[1], t_min)
+            return None if bp is None else (bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
         if noise.use_color or noise.use_depth:
-            for r0, r1 in row_bands(proj, max_pairs):
-                bp = band_pairs(proj, r0, r1, t_min)
-                if bp is None:
-                    continue
-                E = E.index_add(1, bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
+            if threads > 1 and not differentiable:
+                wdt = (proj.box[:, 1] - proj.box[:, 0] + 1) * (proj.box[:, 3] - proj.box[:, 2] + 1)
+                per = min(max_pairs, int(wdt.sum()) // int(threads) + 1)
+                parts = _band_pool(int(threads)).map(_in_thread(band), row_bands(proj, per))
+            else:
+                parts = map(band, row_bands(proj, max_pairs))
+            for part in parts:
+                if part is not None:
+                    E = E.index_add(1, *part)
         Hc = _blocks_from_moments(E, _alpha_coefficients(proj, camera))
         # camera frame -> world: d/dmu = (d/dp_cam) R^T, H_world = R H_cam R^T
         R = proj.R
@@ -380,6 +391,29 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     if differentiable:
         return H
     return H.double().cpu().numpy()
+
+
+_POOL = {}
+
+
+def _band_pool(n: int):
+    """A shared pool of ``n`` threads for the row bands of :func:`position_information`."""
+    if n not in _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL[n] = ThreadPoolExecutor(n, thread_name_prefix='semsafe-bands')
+    return _POOL[n]
+
+
+def _in_thread(fn):
+    """fn run in a pool thread with the caller's grad mode and torch thread count."""
+    grad, n = torch.is_grad_enabled(), torch.get_num_threads()
+
+    def run(*a):
+        if torch.get_num_threads() != n:
+            torch.set_num_threads(n)
+        with torch.set_grad_enabled(grad):
+            return fn(*a)
+    return run
 
 
 def information_utility(H_view, H_prior) -> torch.Tensor:
