@@ -597,7 +597,7 @@ class GaussianFusion:
 
 def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int = 1, skip=None,
                  prior: Optional[GaussianMap] = None, max_frames: Optional[int] = None,
-                 noise=None) -> Tuple[GaussianFusion, dict]:
+                 noise=None, on_frame=None) -> Tuple[GaussianFusion, dict]:
     """Map the frames ``seq.indices(stride, skip)`` of an :class:`RGBDSequence`.
 
     Returns the fusion and timing stats: ``frames`` integrated, ``seconds``
@@ -605,6 +605,10 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
     excluded), ``info_seconds`` the information model cost the caller's thread (all of it
     in line; with ``info_async`` the snapshot, the wait for the worker and the adding),
     ``info_compute_seconds`` the information model's own time (in the worker when async).
+
+    ``on_frame(fusion, frame)``, when given, runs after each integrated frame (e.g. a
+    photometric refinement step); the seconds it returns are summed into ``hook_seconds``
+    (and are part of ``seconds``).
     """
     fusion = GaussianFusion(params, noise=noise)
     if prior is not None:
@@ -612,7 +616,7 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
     idx = seq.indices(stride, skip)
     if max_frames is not None:
         idx = idx[:max_frames]
-    t_int = t_info = t_compute = 0.0
+    t_int = t_info = t_compute = t_hook = 0.0
     t0 = time.perf_counter()
     for i in idx:
         fr = seq.frame(i)
@@ -620,6 +624,8 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
         t_int += st.seconds
         t_info += st.info_seconds
         t_compute += st.info_compute_seconds
+        if on_frame is not None:
+            t_hook += float(on_frame(fusion, fr) or 0.0)
     t1 = time.perf_counter()
     t_compute += fusion.finish_information()  # the last view's H_i
     t_int += time.perf_counter() - t1
@@ -628,4 +634,4 @@ def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int
     n = len(idx)
     return fusion, {'frames': n, 'seconds': wall, 'fps': n / wall if wall > 0 else 0.0,
                     'integrate_fps': n / t_int if t_int > 0 else 0.0, 'info_seconds': t_info,
-                    'info_compute_seconds': t_compute, 'indices': idx}
+                    'info_compute_seconds': t_compute, 'hook_seconds': t_hook, 'indices': idx}

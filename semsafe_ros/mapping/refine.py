@@ -533,33 +533,14 @@ def map_sequence_refined(seq, camera, params=None, refine_params: Optional[Refin
     frames (written back into the fusion). Returns (fusion, stats, refiner); ``stats`` has
     map_sequence's keys (``seconds`` and ``fps`` include the refinement) plus
     ``refine_seconds``."""
-    from .fusion import GaussianFusion
-    fusion = GaussianFusion(params, noise=noise)
-    if prior is not None:
-        fusion.load_prior(prior)
+    from .fusion import map_sequence
     refiner = MapRefiner(refine_params, device)
-    idx = seq.indices(stride, skip)
-    if max_frames is not None:
-        idx = idx[:max_frames]
-    t_int = t_info = t_compute = t_ref = 0.0
-    t0 = time.perf_counter()
-    for i in idx:
-        fr = seq.frame(i)
-        st = fusion.integrate(fr.rgb, fr.depth, camera, fr.cam_to_world)
-        t_int += st.seconds
-        t_info += st.info_seconds
-        t_compute += getattr(st, 'info_compute_seconds', 0.0)
+
+    def refine_step(fusion, fr):
         if refiner.add_frame(fr.rgb, fr.depth, camera, fr.cam_to_world):
-            t_ref += refiner.refine_fusion(fusion).stats.seconds
-    finish = getattr(fusion, 'finish_information', None)  # the last view's H_i (async)
-    if finish is not None:
-        t1 = time.perf_counter()
-        t_compute += finish()
-        t_int += time.perf_counter() - t1
-        t_info += time.perf_counter() - t1
-    wall = time.perf_counter() - t0
-    n = len(idx)
-    return fusion, {'frames': n, 'seconds': wall, 'fps': n / wall if wall > 0 else 0.0,
-                    'integrate_fps': n / t_int if t_int > 0 else 0.0, 'info_seconds': t_info,
-                    'info_compute_seconds': t_compute, 'refine_seconds': t_ref,
-                    'indices': idx}, refiner
+            return refiner.refine_fusion(fusion).stats.seconds
+        return 0.0
+    fusion, st = map_sequence(seq, camera, params, stride, skip, prior, max_frames, noise,
+                              on_frame=refine_step)
+    st['refine_seconds'] = st['hook_seconds']
+    return fusion, st, refiner
