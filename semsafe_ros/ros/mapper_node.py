@@ -77,8 +77,8 @@ class GaussianMapperNode(Node):
         P['information'] = declare(self, 'information', True, 'accumulate the position '
                                    'information H_i of every Gaussian')
         P['information_every'] = declare(self, 'information_every', 10, 'accumulate H_i on '
-                                         'every k-th fused frame (it costs ~50x a fusion step '
-                                         'on a laptop CPU)', 1, 10000)
+                                         'every k-th fused frame (about 3x the cost of a fusion '
+                                         'step on 2 CPU cores, docs/BENCHMARKS.md)', 1, 10000)
         P['prior_map'] = declare(self, 'prior_map', '', 'PLY to start from ("" = empty)')
         P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
                                  'writes the PLY')
