@@ -64,6 +64,7 @@ barrier_node:
       rate_hz: 2.0
       info_threshold: 0.05
       model: footprint     # information model of I: footprint (closed form) or exact
+      torch_threads: 1     # 1: the evaluation does not compete with the barrier thread
       max_age: 2.0
 
 astar_planner:

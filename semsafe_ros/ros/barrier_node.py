@@ -88,6 +88,10 @@ class BarrierNode(Node):
         P['perception.model'] = declare(self, 'perception.model', PerceptionParams().model,
                                         'information model of I: footprint (closed form, '
                                         'fast) or exact (the pair renderer)')
+        P['perception.torch_threads'] = declare(self, 'perception.torch_threads', 1,
+                                                'torch threads of the h_p evaluation (more '
+                                                'than 1 competes with the barrier thread on '
+                                                'a small CPU; 0 = torch default)', 0, 256)
         P['perception.max_age'] = declare(self, 'perception.max_age', 2.0, 'h_p older than '
                                           'this is not sent (perception_active = 0) [s]',
                                           0.05, 60.0)
@@ -228,6 +232,9 @@ class BarrierNode(Node):
     def _make_perception(self, gmap, barrier):
         from ..perception.pose import CameraMount
         from ..perception.utility import PerceptionParams, PerceptionUtility
+        if self._p['perception.torch_threads'] > 0:
+            import torch
+            torch.set_num_threads(int(self._p['perception.torch_threads']))
         try:
             return PerceptionUtility(
                 gmap, mount=CameraMount(matrix=self.mount_T),
