@@ -93,3 +93,17 @@ def test_plant_corner_collision_is_reproduced_and_fixed(plant_ply):
     assert clear < 0.0 and 'infeasible' in statuses
     clear, statuses = _plant_trial_from(_X44, _GOAL2, 'braking', certify=True)
     assert clear >= 0.0
+
+
+def test_paired_deviation_uses_the_baselines_trials_only():
+    s = st.Settings(sizes=(1000,), cs=(0.9,), trials=3, baseline_trials=2)
+    mk = lambda m, k, dev: st.Trial(m, 1000, 0.9, k, True, 0.1, dev, 1.0, [1.0])  # noqa: E731
+    trials = [mk('ours c=0.90', 0, 0.1), mk('ours c=0.90', 1, 0.3), mk('ours c=0.90', 2, 5.0),
+              mk('per-Gaussian', 0, 0.2), mk('per-Gaussian', 1, 0.4)]
+    table, res = st._table(s, trials)
+    ours, base = res
+    assert ours['control_deviation'] == pytest.approx(1.8)
+    assert ours['control_deviation_paired'] == pytest.approx(0.2)
+    assert base['control_deviation_paired'] == pytest.approx(0.3)
+    _, res = st._table(s, trials[:3])
+    assert res[0]['control_deviation_paired'] is None

@@ -293,13 +293,22 @@ def _table(s: Settings, trials):
                  'fallback_steps': int(sum(t.fallbacks for t in ts)),
                  'grad_max': float(np.nanmax([t.grad_max for t in ts]))
                  if any(np.isfinite(t.grad_max) for t in ts) else None}
+            # The baseline runs trials 0..baseline_trials-1 only: deviation over those same
+            # start/goal pairs is the like-for-like comparison.
+            base_ks = {t.k for t in trials if t.size == size and t.method == 'per-Gaussian'}
+            paired = [t.deviation for t in ts if t.k in base_ks]
+            r['control_deviation_paired'] = float(np.mean(paired)) if paired else None
             results.append(r)
             rows.append([f'{size // 1000}k', name, r['trials'], f'{r["safety_rate"]:.0f}%',
                          r['step_ms_median'], r['min_clearance_mean'], r['min_clearance_worst'],
-                         r['control_deviation'], r['goal_progress'], r['fallback_steps']])
+                         r['control_deviation'],
+                         float('nan') if r['control_deviation_paired'] is None
+                         else r['control_deviation_paired'],
+                         r['goal_progress'], r['fallback_steps']])
     table = markdown_table(['scene', 'method', 'trials', 'safety rate', 'time/step [ms]',
                             'min clearance (mean)', 'min clearance (worst)',
-                            'mean abs(u - u_ref)', 'goal progress', 'fallback steps'], rows)
+                            'mean abs(u - u_ref)', "mean abs(u - u_ref), the baseline's trials",
+                            'goal progress', 'fallback steps'], rows)
     return table, results
 
 
