@@ -21,7 +21,8 @@ Methods:
 Columns: safety rate, median time per step of the safety filter (barrier +
 QP, or distances + QP), mean over trials of the minimum ground-truth
 clearance (distance to the nearest ellipsoid minus the robot radius), control
-deviation mean |u - u_ref|, goal progress 1 - d_min(goal) / d_0.
+deviation mean |u - u_ref| (also over the baseline's own trials 0..baseline_trials-1,
+the like-for-like comparison), goal progress 1 - d_min(goal) / d_0.
 """
 from __future__ import annotations
 
