@@ -6,7 +6,7 @@ import torch
 from semsafe_ros.render import PinholeCamera, look_at, map_tensors, render, render_map
 from semsafe_ros.render.information import (SensorNoise, information_utility,
                                             position_information, visibility)
-from semsafe_ros.render.synthetic import plane_map, room_map
+from semsafe_ros.render.synthetic import plane_map, room_map, stacked_planes
 
 F64 = torch.float64
 
@@ -208,11 +208,7 @@ def test_early_termination_changes_blocks_negligibly():
     # six stacked opaque layers: most (pixel, Gaussian) pairs lie behind T < 1e-4. The pairs in
     # front keep exact gradients (their sums over what lies behind still see every pair); only
     # the terminated pairs' own terms are dropped
-    layers = [plane_map([0, 0, 2.0 + 0.1 * i], [1, 0, 0], [0, 1, 0], 1.0, 1.0, spacing=0.04,
-                        opacity=0.9, rng=np.random.default_rng(i)) for i in range(6)]
-    scene = layers[0]
-    for g in layers[1:]:
-        scene = scene.concatenate(g)
+    scene, plane = stacked_planes()
     cam = PinholeCamera.primesense(64, 48)
     T = look_at([0.05, 0.0, 0.0], [0, 0, 2.0], up=[0, -1, 0])
     assert render_map(scene, cam, T).num_pairs < 0.5 * render_map(scene, cam, T, t_min=0.0).num_pairs
@@ -222,7 +218,7 @@ def test_early_termination_changes_blocks_negligibly():
     err = np.linalg.norm(H - H_all, axis=(1, 2))
     assert np.linalg.norm(H - H_all) < 1e-6 * np.linalg.norm(H_all)
     assert err.max() < 1e-6 * norm.max()
-    front = np.arange(len(layers[0]))
+    front = np.flatnonzero(plane == 0)
     assert np.allclose(H[front], H_all[front], rtol=1e-9, atol=1e-9 * norm.max())
 
 

@@ -9,7 +9,7 @@ from semsafe_ros.map import GaussianMap
 from semsafe_ros.render import (PinholeCamera, check_pose, look_at, map_tensors, parse_pose,
                                 pixel_contributions, render, render_map)
 from semsafe_ros.render.splat import ALPHA_MAX, ALPHA_MIN, T_MIN, quat_to_rotmat
-from semsafe_ros.render.synthetic import plane_map, room_map
+from semsafe_ros.render.synthetic import plane_map, room_map, stacked_planes
 
 F64 = torch.float64
 
@@ -145,11 +145,7 @@ def test_matches_dense_reference(max_pairs, t_min):
 def test_early_termination_error_is_bounded_by_t_min():
     # a stack of opaque layers: most pairs lie behind T < 1e-4, and dropping them changes
     # each pixel's silhouette and colour by at most t_min (depth by t_min * depth range / A)
-    layers = [plane_map([0, 0, 2.0 + 0.1 * i], [1, 0, 0], [0, 1, 0], 1.0, 1.0, spacing=0.04,
-                        opacity=0.9, rng=np.random.default_rng(i)) for i in range(6)]
-    scene = layers[0]
-    for g in layers[1:]:
-        scene = scene.concatenate(g)
+    scene, plane = stacked_planes()
     cam = PinholeCamera.primesense(64, 48)
     T = look_at([0.05, 0.0, 0.0], [0, 0, 2.0], up=[0, -1, 0])
     full = render_map(scene, cam, T, dtype=F64, t_min=0.0)

@@ -63,3 +63,15 @@ def room_map(target_gaussians=50_000, size=(5.0, 4.0, 2.6), seed=0) -> GaussianM
     for p in parts[1:]:
         out = out.concatenate(p)
     return out
+
+
+def stacked_planes(layers=6, z0=2.0, gap=0.1, size=1.0, spacing=0.04, opacity=0.9):
+    """``layers`` parallel square planes facing -z, ``gap`` apart from ``z0``: seen from the
+    origin most (pixel, Gaussian) pairs lie behind the first planes (transmittance ~0), the
+    case early ray termination is for. Returns (map, plane index of each Gaussian)."""
+    planes = [plane_map([0, 0, z0 + gap * i], [1, 0, 0], [0, 1, 0], size, size, spacing=spacing,
+                        opacity=opacity, rng=np.random.default_rng(i)) for i in range(layers)]
+    scene = planes[0]
+    for g in planes[1:]:
+        scene = scene.concatenate(g)
+    return scene, np.repeat(np.arange(layers), [len(g) for g in planes])
