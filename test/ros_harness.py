@@ -86,3 +86,26 @@ def odom_msg(x, y, z, yaw, v, stamp):
     T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
     T[:3, 3] = [x, y, z]
     return cv.make_odometry(T, v, 0.0, stamp)
+
+
+def icl_bag_frames(until_ns=1_700_000_002 * 10**9):
+    """The recorded ICL bag's first seconds as messages: ({log time: {topic: msg}} of the
+    camera topics, [Odometry]) for feeding a mapper node by hand."""
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from semsafe_ros.ros.bag import iter_bag
+    from test_ros_bag import ICL_BAG
+    cls = {'/odom': Odometry, '/camera/color/image_raw': Image,
+           '/camera/depth/image_raw': Image, '/camera/camera_info': CameraInfo}
+    frames, odoms = {}, []
+    for m in iter_bag(ICL_BAG, list(cls)):
+        if m.log_time_ns > until_ns:
+            break
+        msg = deserialize_message(m.data, cls[m.topic])
+        if m.topic == '/odom':
+            odoms.append(msg)
+        else:
+            frames.setdefault(m.log_time_ns, {})[m.topic] = msg
+    return frames, odoms

@@ -278,25 +278,9 @@ def test_cli_refine_reports_time_and_losses(icl_dir, tmp_path, capsys):
 
 @pytest.mark.ros
 def test_mapper_node_refines_every_k_frames(icl_dir):
-    from rclpy.serialization import deserialize_message
-    from nav_msgs.msg import Odometry
-    from sensor_msgs.msg import CameraInfo, Image
-
-    from ros_harness import Graph
-    from semsafe_ros.ros.bag import iter_bag
+    from ros_harness import Graph, icl_bag_frames
     from semsafe_ros.ros.mapper_node import GaussianMapperNode
-    from test_ros_bag import ICL_BAG
-    cls = {'/odom': Odometry, '/camera/color/image_raw': Image,
-           '/camera/depth/image_raw': Image, '/camera/camera_info': CameraInfo}
-    frames, odoms = {}, []
-    for m in iter_bag(ICL_BAG, list(cls)):
-        if m.log_time_ns > 1_700_000_002 * 10**9:
-            break
-        msg = deserialize_message(m.data, cls[m.topic])
-        if m.topic == '/odom':
-            odoms.append(msg)
-        else:
-            frames.setdefault(m.log_time_ns, {})[m.topic] = msg
+    frames, odoms = icl_bag_frames()
     g = Graph('refine')
     try:
         auto = g.add(GaussianMapperNode, information=False)

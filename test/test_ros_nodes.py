@@ -209,25 +209,11 @@ def test_perception_row_on(plant_map):
 def test_mapper_survives_bad_frames(icl_dir):
     """Dropped, reordered, NaN/zero-depth and wrongly encoded frames: skipped with a
     counter or fused by stamp; the map still grows."""
-    from rclpy.serialization import deserialize_message
-    from nav_msgs.msg import Odometry
-    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+    from sensor_msgs.msg import PointCloud2
 
-    from semsafe_ros.ros.bag import iter_bag
+    from ros_harness import icl_bag_frames
     from semsafe_ros.ros.mapper_node import GaussianMapperNode
-    from test_ros_bag import ICL_BAG
-    cls = {'/odom': Odometry, '/camera/color/image_raw': Image,
-           '/camera/depth/image_raw': Image, '/camera/camera_info': CameraInfo}
-    frames = {}
-    odoms = []
-    for m in iter_bag(ICL_BAG, list(cls)):
-        if m.log_time_ns > 1_700_000_002 * 10**9:
-            break
-        msg = deserialize_message(m.data, cls[m.topic])
-        if m.topic == '/odom':
-            odoms.append(msg)
-        else:
-            frames.setdefault(m.log_time_ns, {})[m.topic] = msg
+    frames, odoms = icl_bag_frames()
     stamps = sorted(frames)
     g = Graph('mapper')
     try:
