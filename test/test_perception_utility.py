@@ -194,6 +194,10 @@ def test_bad_input_gives_clear_errors(model):
         PerceptionParams(gradient='magic')
     with pytest.raises(ValueError):
         PerceptionParams(resolution=(0, 10))
+    with pytest.raises(ValueError, match='dtype'):
+        PerceptionParams(dtype='float16')
+    with pytest.raises(ValueError, match='model'):
+        PerceptionParams(model='magic')
 
 
 def test_row_feeds_the_control_cores_perception_row(model):

@@ -98,6 +98,8 @@ class PerceptionParams:
             raise ValueError(f"model must be 'footprint' or 'exact', got {self.model!r}")
         if self.gradient not in ('auto', 'autograd', 'fd'):
             raise ValueError(f"gradient must be 'auto', 'autograd' or 'fd', got {self.gradient!r}")
+        if self.dtype not in ('float32', 'float64'):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
     @property
     def gradient_mode(self) -> str:
@@ -105,8 +107,6 @@ class PerceptionParams:
         if self.gradient != 'auto':
             return self.gradient
         return 'autograd' if self.model == 'footprint' else 'fd'
-        if self.dtype not in ('float32', 'float64'):
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 
 
 @dataclass
