@@ -113,6 +113,24 @@ def test_safety_row_never_relaxed_for_perception():
     assert r.active == ()
 
 
+def test_perception_row_dropped_close_to_obstacles():
+    # perception wants to turn hard; with perception_min_h_s = 0.15 it may only while
+    # h_s >= 0.15: closer, the reference passes unchanged (the safety row is slack here)
+    dyn = Unicycle()
+    ctl = CbfQpController(dyn, QpParams(perception_min_h_s=0.15))
+    x = np.zeros(3)
+    perception = (-1.0, np.array([0.0, 0, 0, 5.0]))
+    u_ref = np.array([0.05, 0.0])
+    grad = np.array([-1.0, 0, 0])
+    far = ctl.step(x, u_ref, (0.5, grad, np.zeros((3, 3))), perception)
+    assert far.ok and 'perception' in far.active and far.u[1] > 0.1
+    near = ctl.step(x, u_ref, (0.1, grad, np.zeros((3, 3))), perception)
+    assert near.ok and near.h_p is None and near.delta == 0.0 and np.allclose(near.u, u_ref, atol=1e-5)
+    # the default keeps the row at any h_s
+    r = CbfQpController(dyn).step(x, u_ref, (0.1, grad, np.zeros((3, 3))), perception)
+    assert 'perception' in r.active
+
+
 def test_infeasible_brakes_and_flags():
     car = Ackermann(a_brake=1.0)
     ctl = CbfQpController(car)

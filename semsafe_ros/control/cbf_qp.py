@@ -56,6 +56,10 @@ class QpParams:
     # the braking-distance standoff h - L D(v) in its zeroth-order term, rows.braking_row).
     # With 'braking' every fallback is the straight brake along -v.
     safety_form: str = 'hocbf'
+    # The perception row enters only while h_s >= this [m]: near an obstacle the controller
+    # stops trading progress for information (a car steered toward what it wants to see can
+    # come to rest at h_s = 0 facing it, where it cannot turn without moving). -inf: always.
+    perception_min_h_s: float = -math.inf
 
     def __post_init__(self):
         if not (self.lambda_delta > 0 and self.tol > 0 and self.dt > 0 and self.max_iter > 0):
@@ -199,6 +203,8 @@ class CbfQpController:
         x = np.asarray(x, dtype=float)
         u_ref = np.asarray(u_ref, dtype=float).reshape(-1)
         h, grad, hess = unpack_safety(safety)
+        if perception is not None and not h >= self.params.perception_min_h_s:
+            perception = None   # too close for information seeking (QpParams.perception_min_h_s)
         h_p, grad_p = (None, None) if perception is None else (float(perception[0]),
                                                                np.asarray(perception[1], float))
         if x.shape != (self.dyn.n,) or u_ref.shape != (m,):

@@ -71,6 +71,9 @@ class CbfControllerNode(Node):
         P['gamma_p'] = declare(self, 'gamma_p', 1.0, 'perception row gain [1/s]', 1e-3, 1e3)
         P['lambda_delta'] = declare(self, 'lambda_delta', 10.0, 'perception slack weight',
                                     1e-6, 1e6)
+        P['perception_min_h_s'] = declare(self, 'perception_min_h_s', 0.15, 'the perception '
+                                          'row is used only while h_s is at least this [m]',
+                                          -1e6, 1e6)
         P['lookahead'] = declare(self, 'lookahead', 0.3, 'pure-pursuit lookahead [m]', 0.01,
                                  10.0)
         P['v_des'] = declare(self, 'v_des', 0.5, 'cruise speed [m/s]', 0.0, 50.0)
@@ -93,7 +96,8 @@ class CbfControllerNode(Node):
                              a_max=P['a_max'], a_brake=P['a_brake'], steer_max=P['steer_max'])
         self.qp = CbfQpController(self.dyn, QpParams(
             gains=RowGains(k1=P['k1'], k2=P['k2'], gamma_p=P['gamma_p']),
-            lambda_delta=P['lambda_delta'], dt=period))
+            lambda_delta=P['lambda_delta'], dt=period,
+            perception_min_h_s=P['perception_min_h_s']))
         self.pursuit = PurePursuit(lookahead=P['lookahead'], v_des=P['v_des'],
                                    goal_tolerance=P['goal_tolerance'])
         self.period = period
