@@ -99,7 +99,7 @@ cbf_controller:
     k2: 2.0
     gamma_p: 1.0
     lambda_delta: 10.0
-    perception_min_h_s: 0.15   # [m] no information seeking closer than this (demo: 3/6 -> 4/4 runs reach the goal)
+    perception_min_h_s: 0.15   # [m] no information seeking closer than this (demo: 3/6 -> 6/6 runs reach the goal, docs/ros.md)
     lookahead: 0.3
     v_des: 0.5
     goal_tolerance: 0.05
