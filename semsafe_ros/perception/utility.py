@@ -347,19 +347,14 @@ class PerceptionUtility:
             info = float(val.detach())
         else:
             with torch.no_grad():
-                info = float(info_at(camera_to_world(pose, self.mount)))
+                T = camera_to_world(pose, self.mount)
+                info = float(info_at(T))
                 vis = dict(diag)
                 if gradient and info != 0.0:
-                    T = camera_to_world(pose, self.mount)
                     z = (self.gmap.means[ids] - T[:3, 3]) @ T[:3, 2]
                     z = z[z > self.params.near]
-                    dp, dyaw = self.fd_steps(float(np.median(z)) if len(z) else 1.0)
-                    for k, h in enumerate((dp, dp, dp, dyaw)):
-                        e = np.zeros(4)
-                        e[k] = h
-                        hi = float(info_at(camera_to_world(pose + e, self.mount)))
-                        lo = float(info_at(camera_to_world(pose - e, self.mount)))
-                        grad[k] = (hi - lo) / (2 * h)
+                    steps = self.fd_steps(float(np.median(z)) if len(z) else 1.0)
+                    grad = self._central_differences(lambda Ts: float(info_at(Ts)), pose, steps)
                 diag = vis
         return info, grad, diag.get('visible', 0), diag.get('rendered', 0)
 
@@ -394,13 +389,18 @@ class PerceptionUtility:
 
     def _grad_fd(self, ts, target, prior, pose, scale, steps) -> np.ndarray:
         """Central differences, all stepped views rendered from the one swept set."""
+        return self._central_differences(lambda T: self._info(ts, target, prior, T, scale),
+                                         pose, steps)
+
+    def _central_differences(self, info_fn, pose, steps) -> np.ndarray:
+        """(4,) central differences of ``info_fn(cam_to_world)`` w.r.t. (x, y, z, yaw)."""
         dp, dyaw = steps
         g = np.zeros(4)
         for k, h in enumerate((dp, dp, dp, dyaw)):
             e = np.zeros(4)
             e[k] = h
-            hi = self._info(ts, target, prior, camera_to_world(pose + e, self.mount), scale)
-            lo = self._info(ts, target, prior, camera_to_world(pose - e, self.mount), scale)
+            hi = info_fn(camera_to_world(pose + e, self.mount))
+            lo = info_fn(camera_to_world(pose - e, self.mount))
             g[k] = (hi - lo) / (2 * h)
         return g
 
