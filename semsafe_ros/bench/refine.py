@@ -36,14 +36,6 @@ def add_parser(sub):
     return p
 
 
-def _size(s, flag):
-    try:
-        w, h = (int(v) for v in s.lower().split('x'))
-    except ValueError:
-        raise ValueError(f'{flag} must be WxH, got {s!r}') from None
-    return w, h
-
-
 def run(args):
     import json
     import os
@@ -53,6 +45,7 @@ def run(args):
     import torch
 
     from semsafe_ros.bench.common import machine
+    from semsafe_ros.cli.info import parse_size
     from semsafe_ros.mapping.evaluation import (heldout_depth_error, surface_accuracy,
                                                 tsdf_reconstruction)
     from semsafe_ros.mapping.frames import Frame, RGBDSequence
@@ -70,8 +63,8 @@ def run(args):
         raise ValueError('--stride must be >= 2 (held-out frames lie between mapped ones)')
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    rw, rh = _size(args.resolution, '--resolution')
-    hw, hh = _size(args.heldout_resolution, '--heldout-resolution')
+    rw, rh = parse_size(args.resolution, '--resolution')
+    hw, hh = parse_size(args.heldout_resolution, '--heldout-resolution')
     seq = RGBDSequence(os.path.join(d, 'image/*.jpg'), os.path.join(d, 'depth/*.png'),
                        os.path.join(d, 'trajectory.log'), max_depth=6.0)
     cam = PinholeCamera.primesense()

@@ -88,12 +88,8 @@ def refine_params(args):
         if getattr(args, flag) is not None:
             kw[name] = getattr(args, flag)
     if args.refine_resolution:
-        try:
-            w, h = (int(v) for v in args.refine_resolution.lower().split('x'))
-        except ValueError:
-            raise ValueError(f"--refine-resolution must be WxH (e.g. 160x120), got "
-                             f"{args.refine_resolution!r}") from None
-        kw['width'], kw['height'] = w, h
+        from semsafe_ros.cli.info import parse_size
+        kw['width'], kw['height'] = parse_size(args.refine_resolution, '--refine-resolution')
     return RefineParams(**kw)
 
 
