@@ -305,6 +305,10 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     caap_params = CaapParams(fov=2 * math.atan2(intr.width / 2, intr.fx),
                              position_gradient=s.caap_position_gradient)
     model_kw = perception_params_model(s.perception_model) if method == 'ours' else {}
+    if method == 'ours':   # the same for every evaluation of the trial
+        from semsafe_ros.perception.utility import PerceptionParams, PerceptionUtility
+        p_params = PerceptionParams(info_threshold=s.info_threshold, reg=s.reg,
+                                    gradient=s.gradient, **model_kw)
 
     def perceive(x, pose):
         if method == 'caap':
@@ -313,22 +317,20 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         path = _path_ahead(nominal.path, x[:2], s.horizon, s.height)
         if path is None or len(maps.gmap) == 0:
             return None
-        from semsafe_ros.perception.utility import PerceptionParams, PerceptionUtility
         # Only what the camera can reach is handed to the renderer (the map is rebuilt
         # every frame, so the utility is too).
         near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) <= s.max_range + 0.5
         if not near.any():
             return None
-        params = PerceptionParams(info_threshold=s.info_threshold, reg=s.reg,
-                                  gradient=s.gradient, **model_kw)
         util = PerceptionUtility(maps.gmap.subset(near), camera=cam, mount=p_mount,
-                                 params=params, min_rho_fn=maps.barrier.min_rho)
+                                 params=p_params, min_rho_fn=maps.barrier.min_rho)
         return util.evaluate(pose, path=path).row()
 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
     failures, goal_t, row, perception_errors = 0, math.inf, None, 0
     sigma = normalised_uncertainty(maps.gmap, maps.unc)
+    back = int(round(s.stall_time / s.dt))   # steps in the stall window
     for k in range(s.steps):
         x = world.x
         pose = world.pose()
@@ -369,7 +371,6 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         if np.linalg.norm(world.pose()[:2] - goal[:2]) <= s.goal_tolerance:
             goal_t = rec.t
             break
-        back = int(round(s.stall_time / s.dt))
         if len(P) > back and np.linalg.norm(P[-1][:2] - P[-1 - back][:2]) < 0.1:
             break     # stalled (deadlock or no path): the goal time stays infinite
     tr = Trial(kind, seed, method, np.array(T), np.array(P), np.array(HS), np.array(HP),
