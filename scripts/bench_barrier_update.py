@@ -10,8 +10,6 @@ moves --changed x N existing ones (what a mapper publishing a growing map does).
 """
 import argparse
 import copy
-import platform
-import sys
 import time
 
 import numpy as np
@@ -24,10 +22,12 @@ def main(argv=None):
     ap.add_argument('--changed', type=float, default=0.01)
     ap.add_argument('--repeat', type=int, default=3)
     a = ap.parse_args(argv)
+    from semsafe_ros.bench.barrier import default_splat
+    from semsafe_ros.bench.common import machine
     from semsafe_ros.map.ply import read_ply
     from semsafe_ros.ros.barrier_node import changed_rows
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
-    plant = read_ply('/work/shared/data/splats/plant.ply')
+    plant = read_ply(default_splat())
     span = np.ptp(plant.means[:, 1]) + 0.1
     tiles, k = [], 0
     while sum(len(t) for t in tiles) < a.gaussians:
@@ -64,7 +64,8 @@ def main(argv=None):
         b.update(new, changed=ch)
         upd.append(time.perf_counter() - t0)
         diff.append(t1 - t0)
-    print(f'{platform.processor() or platform.machine()}, python {sys.version.split()[0]}; '
+    m = machine()
+    print(f"{m['cpu']} ({m['cores']} cores, load {m['loadavg_1min']}), python {m['python']}; "
           f'{len(big)} -> {len(new)} Gaussians (+{n_new} new, {n_ch} changed)')
     print(f'full build      median {1e3 * np.median(build):.0f} ms')
     print(f'update (node)   median {1e3 * np.median(upd):.0f} ms '
