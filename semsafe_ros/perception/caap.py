@@ -181,7 +181,7 @@ class CaapField:
         if pose.shape != (4,) or not np.isfinite(pose).all():
             raise ValueError(f'robot pose must be 4 finite numbers (x, y, z, yaw), got {pose!r}')
         p = self.params
-        x, y, z, yaw = pose
+        yaw = pose[3]
         e = np.array([math.cos(yaw), math.sin(yaw)])
         e_perp = np.array([-e[1], e[0]])
         counted = len(self._grid.near(pose[:2] + self.camera_offset * e, p.radius))
