@@ -417,7 +417,7 @@ class FootprintModel:
             vr = bins[g] * buf['npix'] + rows
             V = torch.index_select(buf['vol'], 0, vr)        # (9n, 14)
             P = torch.index_select(buf['pix'], 0, rows)
-            lam, lam2, tb, tb2, tz, tz2 = V[:, :6].unbind(1)
+            _, lam2, tb, tb2, tz, tz2 = V[:, :6].unbind(1)
             tc = V[:, 6:9]
             A_after, U_after, C_after = V[:, 9], V[:, 10], V[:, 11:14]
             A, U = P.unbind(1)
