@@ -117,7 +117,7 @@ def run(args):
     rows = []
     for name, gmap, pose in _scenes(args):
         for target in targets:
-            r, n = _radius_for(gmap, pose, target)
+            r, _ = _radius_for(gmap, pose, target)
             mask = MaskParams(r_min=r, beta_1=0.0, spacing=min(0.5 * r, 0.15))
             for res in args.resolutions.split(','):
                 w, h = (int(v) for v in res.lower().split('x'))
