@@ -82,8 +82,8 @@ def run(args):
     g0, g1 = plain.map, refined.map
     dev = default_device()
 
-    kfs = [make_keyframe(seq.frame(i).rgb, seq.frame(i).depth, cam, seq.frame(i).cam_to_world,
-                         rw, rh, i, dev) for i in mapped]
+    kfs = [make_keyframe(f.rgb, f.depth, cam, f.cam_to_world, rw, rh, i, dev)
+           for i, f in ((i, seq.frame(i)) for i in mapped)]
 
     def kf_loss(g):
         loss, terms = map_loss(g, kfs, rp, dev)
@@ -91,19 +91,18 @@ def run(args):
 
     hcam = cam.scaled(hw, hh)
 
-    def held_frames():
-        for i in held:
-            f = seq.frame(i)
-            if (hw, hh) == (cam.width, cam.height):
-                yield f
-            else:
-                k = make_keyframe(f.rgb, f.depth, cam, f.cam_to_world, hw, hh, i, 'cpu')
-                dd = k.depth.numpy().copy()
-                dd[~k.valid.numpy()] = np.nan
-                yield Frame(i, None, dd, f.cam_to_world)
+    def held_frame(i):
+        f = seq.frame(i)
+        if (hw, hh) == (cam.width, cam.height):
+            return Frame(i, None, f.depth, f.cam_to_world)  # depth is all the metric reads
+        k = make_keyframe(f.rgb, f.depth, cam, f.cam_to_world, hw, hh, i, 'cpu')
+        dd = k.depth.numpy().copy()
+        dd[~k.valid.numpy()] = np.nan
+        return Frame(i, None, dd, f.cam_to_world)
+    held_frames = [held_frame(i) for i in held]  # read once, scored against both maps
 
     def held_err(g):
-        e = heldout_depth_error(g, held_frames(), hcam)
+        e = heldout_depth_error(g, held_frames, hcam)
         e.pop('per_frame')
         return e
     mesh = tsdf_reconstruction((seq.frame(i) for i in mapped), cam)
