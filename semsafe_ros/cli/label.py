@@ -66,7 +66,8 @@ def run(args):
         used = 0
         for i in range(0, len(files), args.stride):
             d = depth_to_metres(load_image(depths[i]), args.depth_scale) if depths else None
-            lab.integrate_label_image(gmap, load_image(files[i]), d, camera, poses[i])
+            img = first if i == 0 else load_image(files[i])  # the first is read already
+            lab.integrate_label_image(gmap, img, d, camera, poses[i])
             used += 1
         info['views'] = used
         out = lab.result(gmap)
