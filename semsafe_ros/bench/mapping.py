@@ -42,7 +42,7 @@ def add_parser(sub):
 
 
 def _machine():
-    from semsafe_ros.bench.qp import machine
+    from semsafe_ros.bench.common import machine
     import torch
     m = machine()
     m['torch_threads'] = torch.get_num_threads()
