@@ -289,7 +289,8 @@ def run_demo(out, kind='room', seed=0, perception='on', sim_seconds=40.0, timeou
         if sup is not None:
             sup.close()
     wall = t_end - (t_clock or t_end)
-    summary = summarize_demo(bag, scene, goal_radius)
+    series = _series(bag)   # read the bag once: the summary and the plot share it
+    summary = summarize_demo(bag, scene, goal_radius, series=series)
     live_goal = sup.min_goal_distance if sup is not None else math.inf
     # the supervisor sees every odometry; the recording (best effort) may miss the last ones
     summary['reached_goal'] = summary['reached_goal'] or live_goal <= goal_radius
@@ -309,7 +310,7 @@ def run_demo(out, kind='room', seed=0, perception='on', sim_seconds=40.0, timeou
                                          f"barrier states (too slow on this machine)")
     (out / 'summary.json').write_text(json.dumps(summary, indent=2, default=float) + '\n')
     (out / 'summary.txt').write_text(format_demo(summary) + '\n')
-    plot_demo(bag, scene, out / 'trajectory.png', summary)
+    plot_demo(bag, scene, out / 'trajectory.png', summary, series=series)
     return summary
 
 
@@ -351,8 +352,8 @@ def _series(bag):
 RECORD_SKEW_S = 0.1  # [s] tolerance for cross-topic log order in the recorded bag
 
 
-def summarize_demo(bag, scene, goal_radius) -> dict:
-    S = _series(bag)
+def summarize_demo(bag, scene, goal_radius, series=None) -> dict:
+    S = _series(bag) if series is None else series
     od, br, qp, cl, co, cmd = (S[k] for k in ('odom', 'barrier', 'qp', 'clear', 'coll', 'cmd'))
     goal = np.asarray(scene.goal[:2], float)
     d_goal = np.linalg.norm(od[:, 2:4] - goal, axis=1) if len(od) else np.array([math.inf])
@@ -411,11 +412,11 @@ def format_demo(s: dict) -> str:
         f"path length {s['path_length_m']} m; bag {s['bag']}"])
 
 
-def plot_demo(bag, scene, png, summary):
+def plot_demo(bag, scene, png, summary, series=None):
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    S = _series(bag)
+    S = _series(bag) if series is None else series
     od, br = S['odom'], S['barrier']
     fig = plt.figure(figsize=(13, 5.5))
     gs = fig.add_gridspec(2, 2, width_ratios=[1.2, 1])
