@@ -61,6 +61,7 @@ def compare_models(gmap, poses, ids, params=None, camera=None, gradient_poses=8,
 
     from scipy.stats import spearmanr
 
+    from .pose import camera_to_world
     from .utility import PerceptionParams, PerceptionUtility
     params = PerceptionParams() if params is None else params
     ids = np.asarray(ids, dtype=np.int64)
@@ -69,7 +70,7 @@ def compare_models(gmap, poses, ids, params=None, camera=None, gradient_poses=8,
     ex = PerceptionUtility(gmap, camera=camera, params=replace(params, model='exact',
                                                                 gradient='fd'))
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
-    If, Ie, cos, sign, tsp, terr, depth = [], [], [], [], [], [], []
+    If, Ie, cos, sign, tsp, terr = [], [], [], [], [], []
     for k, pose in enumerate(poses):
         with_grad = k < gradient_poses
         a = fp.evaluate(pose, ids=ids, gradient=with_grad)
@@ -77,11 +78,7 @@ def compare_models(gmap, poses, ids, params=None, camera=None, gradient_poses=8,
         If.append(a.info)
         Ie.append(b.info)
         if with_grad and b.info > 0:
-            from .pose import camera_to_world
-            T = camera_to_world(pose, ex.mount)
-            z = (gmap.means[ids] - T[:3, 3]) @ T[:3, 2]
-            zm = float(np.median(z[z > params.near])) if np.any(z > params.near) else 1.0
-            depth.append(zm)
+            zm = ex.median_depth(camera_to_world(pose, ex.mount), ids)
             ga, gb = a.grad_pose * [1, 1, 1, 1 / zm], b.grad_pose * [1, 1, 1, 1 / zm]
             na, nb = np.linalg.norm(ga), np.linalg.norm(gb)
             if na > 0 and nb > 0:

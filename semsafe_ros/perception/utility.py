@@ -351,9 +351,7 @@ class PerceptionUtility:
                 info = float(info_at(T))
                 vis = dict(diag)
                 if gradient and info != 0.0:
-                    z = (self.gmap.means[ids] - T[:3, 3]) @ T[:3, 2]
-                    z = z[z > self.params.near]
-                    steps = self.fd_steps(float(np.median(z)) if len(z) else 1.0)
+                    steps = self.fd_steps(self.median_depth(T, ids))
                     grad = self._central_differences(lambda Ts: float(info_at(Ts)), pose, steps)
                 diag = vis
         return info, grad, diag.get('visible', 0), diag.get('rendered', 0)
@@ -381,6 +379,12 @@ class PerceptionUtility:
         (g,) = torch.autograd.grad(info, pose_t, allow_unused=True)
         g = np.zeros(4) if g is None else g.detach().cpu().numpy()
         return float(info.detach()), g
+
+    def median_depth(self, cam_to_world: np.ndarray, ids: np.ndarray) -> float:
+        """Median camera depth of the Gaussians ``ids`` beyond the near plane (1.0 if none)."""
+        z = (self.gmap.means[ids] - cam_to_world[:3, 3]) @ cam_to_world[:3, 2]
+        z = z[z > self.params.near]
+        return float(np.median(z)) if len(z) else 1.0
 
     def fd_steps(self, depth: float) -> Tuple[float, float]:
         """(position step [m], yaw step [rad]): ``fd_pixels`` rendered pixels at ``depth``."""
