@@ -280,6 +280,9 @@ def run(s: Settings, out_dir, progress=print) -> dict:
 def _table(s: Settings, trials):
     rows, results = [], []
     for size in s.sizes:
+        # The baseline runs trials 0..baseline_trials-1 only: deviation over those same
+        # start/goal pairs is the like-for-like comparison.
+        base_ks = {t.k for t in trials if t.size == size and t.method == 'per-Gaussian'}
         for name in [f'ours c={c:.2f}' for c in s.cs] + ['per-Gaussian']:
             ts = [t for t in trials if t.size == size and t.method == name]
             if not ts:
@@ -294,9 +297,6 @@ def _table(s: Settings, trials):
                  'fallback_steps': int(sum(t.fallbacks for t in ts)),
                  'grad_max': float(np.nanmax([t.grad_max for t in ts]))
                  if any(np.isfinite(t.grad_max) for t in ts) else None}
-            # The baseline runs trials 0..baseline_trials-1 only: deviation over those same
-            # start/goal pairs is the like-for-like comparison.
-            base_ks = {t.k for t in trials if t.size == size and t.method == 'per-Gaussian'}
             paired = [t.deviation for t in ts if t.k in base_ks]
             r['control_deviation_paired'] = float(np.mean(paired)) if paired else None
             results.append(r)
