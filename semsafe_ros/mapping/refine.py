@@ -253,13 +253,17 @@ def _render(tensors, kf: Keyframe):
     return render(m, q, ls, torch.sigmoid(lo), _colors(fdc), kf.camera, kf.cam_to_world)
 
 
-def _evaluate(tensors, keyframes, params):
-    """Mean loss and terms over keyframes (no gradient)."""
+def _evaluate(tensors, keyframes, params, visible=None):
+    """Mean loss and terms over keyframes (no gradient); ``visible`` (bool per Gaussian),
+    when given, is set where a render touched a Gaussian."""
     import torch
     tot, terms = 0.0, {'color': 0.0, 'depth': 0.0, 'silhouette': 0.0}
     with torch.no_grad():
         for kf in keyframes:
-            t, parts = frame_loss(_render(tensors, kf), kf, params)
+            out = _render(tensors, kf)
+            if visible is not None:
+                visible[out.ids] = True
+            t, parts = frame_loss(out, kf, params)
             tot += float(t)
             for k, v in parts.items():
                 terms[k] += float(v)
@@ -273,13 +277,22 @@ def map_loss(gmap: GaussianMap, keyframes: Sequence[Keyframe],
     minimises, for comparing maps (e.g. plain vs refined)."""
     import torch
 
-    from semsafe_ros.render.splat import default_device, map_tensors
+    from semsafe_ros.render.splat import default_device
     device = default_device() if device is None else torch.device(device)
-    t = map_tensors(gmap, device)
-    ts = (t['means'], t['quats'], t['log_scales'],
-          torch.as_tensor(gmap.opacity_logits, dtype=torch.float32, device=device),
-          torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device))
-    return _evaluate(ts, keyframes, params or RefineParams())
+    return _evaluate(_param_tensors(gmap, device), keyframes, params or RefineParams())
+
+
+def _param_tensors(gmap: GaussianMap, device):
+    """(means, unit quaternions, log-scales, opacity logits, f_dc): the optimised parameters
+    as float32 tensors. Raises on non-finite means, scales or quaternions."""
+    import torch
+
+    from semsafe_ros.render.splat import map_tensors
+    full = map_tensors(gmap, device)
+    q = full['quats'] / full['quats'].norm(dim=1, keepdim=True).clamp_min(1e-12)
+    return (full['means'], q, full['log_scales'],
+            torch.as_tensor(gmap.opacity_logits, dtype=torch.float32, device=device),
+            torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device))
 
 
 def bound_step(tensors, start, frozen, params: RefineParams) -> int:
@@ -334,7 +347,7 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
     """
     import torch
 
-    from semsafe_ros.render.splat import default_device, map_tensors
+    from semsafe_ros.render.splat import default_device
     params = params or RefineParams()
     device = default_device() if device is None else torch.device(device)
     t0 = time.perf_counter()
@@ -354,25 +367,12 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
     if params.torch_threads > 0:
         torch.set_num_threads(params.torch_threads)
     try:
-        full = map_tensors(gmap, device)  # raises on non-finite means, scales, quaternions
-        # The renderer's depth-tested visibility picks the Gaussians to optimise.
+        base = _param_tensors(gmap, device)
+        # The renderer's depth-tested visibility picks the Gaussians to optimise. One pass
+        # gives both (the Gaussians left out touch no keyframe pixel, so the loss of the full
+        # map equals that of the active subset).
         vis = torch.zeros(len(gmap), dtype=torch.bool, device=device)
-        lo_full = torch.as_tensor(gmap.opacity_logits, dtype=torch.float32, device=device)
-        fdc_full = torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device)
-        q_full = full['quats'] / full['quats'].norm(dim=1, keepdim=True).clamp_min(1e-12)
-        base = (full['means'], q_full, full['log_scales'], lo_full, fdc_full)
-        # One pass gives both (the Gaussians left out touch no keyframe pixel, so the loss
-        # of the full map equals that of the active subset).
-        tot, terms = 0.0, {}
-        with torch.no_grad():
-            for kf in keyframes:
-                out = _render(base, kf)
-                vis[out.ids] = True
-                t, parts = frame_loss(out, kf, params)
-                tot += float(t)
-                for k, v in parts.items():
-                    terms[k] = terms.get(k, 0.0) + float(v) / len(keyframes)
-        st.loss_before, st.terms_before = tot / len(keyframes), terms
+        st.loss_before, st.terms_before = _evaluate(base, keyframes, params, vis)
         rows = torch.nonzero(vis).squeeze(1)
         st.active = int(rows.numel())
         if st.active == 0:
