@@ -96,6 +96,7 @@ def run(args):
     import torch
 
     from semsafe_ros.bench.common import machine
+    from semsafe_ros.cli.info import parse_size
     from semsafe_ros.perception import MaskParams, PerceptionParams, PerceptionUtility
     from semsafe_ros.render.splat import default_device
     if args.threads:
@@ -120,7 +121,7 @@ def run(args):
             r, _ = _radius_for(gmap, pose, target)
             mask = MaskParams(r_min=r, beta_1=0.0, spacing=min(0.5 * r, 0.15))
             for res in args.resolutions.split(','):
-                w, h = (int(v) for v in res.lower().split('x'))
+                w, h = parse_size(res, '--resolutions')
                 row = {'scene': name, 'gaussians': len(gmap), 'target_masked': target,
                        'r_min': r, 'resolution': f'{w}x{h}'}
                 if args.agreement:

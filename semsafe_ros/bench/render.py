@@ -84,6 +84,7 @@ def _scenes(args):
 
 def bench_timings(args, device) -> list:
     import torch
+    from semsafe_ros.cli.info import parse_size
     from semsafe_ros.render import PinholeCamera, map_tensors, render
     from semsafe_ros.render.information import information_utility, position_information
     from semsafe_ros.render.splat import T_MIN
@@ -93,7 +94,7 @@ def bench_timings(args, device) -> list:
     for name, gmap, T in _scenes(args):
         ts = map_tensors(gmap, device)
         for res in args.resolutions.split(','):
-            w, h = (int(v) for v in res.lower().split('x'))
+            w, h = parse_size(res, '--resolutions')
             cam = PinholeCamera.primesense(w, h)
 
             def do_render():
