@@ -12,6 +12,11 @@ import numpy as np
 from ..bench.common import machine  # noqa: F401  (re-exported for the experiments)
 
 
+def cli_settings(cli: str) -> List[str]:
+    """The ``key=value`` settings of a command line (a variant of the standard run)."""
+    return [a for a in cli.split() if '=' in a and not a.startswith('-')]
+
+
 def markdown_table(header: Sequence[str], rows: List[Sequence]) -> str:
     def fmt(v):
         if isinstance(v, float):
@@ -53,7 +58,7 @@ class Output:
         wall = time.perf_counter() - self.t0
         meta = {'experiment': self.name, 'settings': settings, 'machine': machine(),
                 'wall_s': wall, 'figures': self.figures}
-        sets = [a for a in settings.get('cli', '').split() if '=' in a and not a.startswith('-')]
+        sets = cli_settings(settings.get('cli', ''))
         if sets:   # a variant of the standard run: say which in its heading
             title = f'{title} [{", ".join(sets)}]'
         md = [f'## {title}', '',
