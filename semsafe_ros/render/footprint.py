@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from .camera import PinholeCamera
-from .splat import ALPHA_MAX, ALPHA_MIN, DEFAULT_BLUR, pose_tensor, quat_to_rotmat
+from .splat import ALPHA_MAX, ALPHA_MIN, DEFAULT_BLUR, map_tensors, pose_tensor, quat_to_rotmat
 
 
 @dataclass
@@ -529,7 +529,6 @@ def footprint_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world, 
     """Drop-in for :func:`position_information` (numpy (N or M, 3, 3) float64, world frame)
     with the closed-form model; for repeated views build one :class:`FootprintModel`."""
     from .information import SensorNoise
-    from .splat import map_tensors
     dtype = torch.float32 if dtype is None else dtype
     ts = gmap_or_tensors if isinstance(gmap_or_tensors, dict) else map_tensors(
         gmap_or_tensors, device, dtype)
