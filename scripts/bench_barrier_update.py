@@ -26,20 +26,10 @@ def main(argv=None):
     from semsafe_ros.bench.common import machine
     from semsafe_ros.map.ply import read_ply
     from semsafe_ros.ros.barrier_node import changed_rows
+    from semsafe_ros.ros.latency import tiled_plant
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     plant = read_ply(default_splat())
-    span = np.ptp(plant.means[:, 1]) + 0.1
-    tiles, k = [], 0
-    while sum(len(t) for t in tiles) < a.gaussians:
-        t = plant.copy()
-        t.means = t.means + np.array([0.0, k * span, 0.0])
-        t.invalidate()
-        tiles.append(t)
-        k += 1
-    big = tiles[0]
-    for t in tiles[1:]:
-        big = big.concatenate(t)
-    big = big.subset(np.arange(a.gaussians))
+    big = tiled_plant(a.gaussians, base=plant, spacing=np.ptp(plant.means[:, 1]) + 0.1)
     big.kappa = np.ones(len(big))
     rng = np.random.default_rng(0)
     n_new, n_ch = int(a.grow * len(big)), int(a.changed * len(big))

@@ -35,14 +35,16 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 PLANT = REPO.parent / 'shared' / 'data' / 'splats' / 'plant.ply'
 
 
-def tiled_plant(n: int):
-    """n real Gaussians: the plant splat, tiled along y (1.2 units apart) as often as needed."""
-    from ..map.ply import read_ply
-    base = read_ply(PLANT)
+def tiled_plant(n: int, base=None, spacing: float = 1.2):
+    """n real Gaussians: ``base`` (default the plant splat), tiled along y (``spacing``
+    units apart) as often as needed."""
+    if base is None:
+        from ..map.ply import read_ply
+        base = read_ply(PLANT)
     gmap = base
     for k in range(1, -(-n // len(base))):
         g = base.copy()
-        g.means = g.means + np.array([0.0, 1.2 * k, 0.0])
+        g.means = g.means + np.array([0.0, spacing * k, 0.0])
         g.invalidate()
         gmap = gmap.concatenate(g)
     return gmap.subset(np.arange(n))
