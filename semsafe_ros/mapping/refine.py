@@ -295,13 +295,27 @@ def _param_tensors(gmap: GaussianMap, device):
             torch.as_tensor(gmap.f_dc, dtype=torch.float32, device=device))
 
 
-def bound_step(tensors, start, frozen, params: RefineParams) -> int:
+def start_normals(start):
+    """(N, 3) unit normals (the smallest axis) of the start parameters of a call."""
+    import torch
+
+    from semsafe_ros.render.splat import quat_to_rotmat
+    _, q0, ls0, _, _ = start
+    with torch.no_grad():
+        R0 = quat_to_rotmat(q0)
+        return torch.gather(R0, 2, ls0.argmin(dim=1)[:, None, None].expand(-1, 3, 1))[:, :, 0]
+
+
+def bound_step(tensors, start, frozen, params: RefineParams, normals=None) -> int:
     """Project the parameters back into the per-call trust region and the absolute bounds;
     revert Gaussians that became non-finite (or whose quaternion collapsed) and freeze them.
-    Modifies ``tensors`` and ``frozen`` in place (no gradient); returns the newly reverted."""
+    Modifies ``tensors`` and ``frozen`` in place (no gradient); returns the newly reverted.
+    ``normals``: :func:`start_normals` of ``start`` (computed here when None; a call's loop
+    passes them, since ``start`` does not change)."""
     import torch
+    nrm = start_normals(start) if normals is None else normals
     m, q, ls, lo, fdc = tensors
-    m0, q0, ls0, lo0, fdc0 = start
+    m0, _, ls0, lo0, fdc0 = start
     with torch.no_grad():
         qn = q.norm(dim=1)
         bad = ~(torch.isfinite(m).all(1) & torch.isfinite(q).all(1) & torch.isfinite(ls).all(1)
@@ -309,9 +323,6 @@ def bound_step(tensors, start, frozen, params: RefineParams) -> int:
         new = bad & ~frozen
         frozen |= bad
         # displacement split along the start normal (the smallest axis) and in the plane
-        from semsafe_ros.render.splat import quat_to_rotmat
-        R0 = quat_to_rotmat(q0)
-        nrm = torch.gather(R0, 2, ls0.argmin(dim=1)[:, None, None].expand(-1, 3, 1))[:, :, 0]
         d = m - m0
         dn = (d * nrm).sum(dim=1, keepdim=True)
         dt = d - dn * nrm
@@ -386,6 +397,7 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
         opt = torch.optim.Adam([{'params': [t], 'lr': lr} for t, lr in zip(tensors, lrs)],
                                eps=1e-15)
         frozen = torch.zeros(st.active, dtype=torch.bool, device=device)
+        normals = start_normals(start)
         order = list(range(len(keyframes)))[::-1]  # newest first
         for it in range(params.iterations):
             kf = keyframes[order[it % len(order)]]
@@ -402,7 +414,7 @@ def refine_map(gmap: GaussianMap, keyframes: Sequence[Keyframe],
                 continue
             opt.step()
             st.applied_steps += 1
-            st.reverted += bound_step(tensors, start, frozen, params)
+            st.reverted += bound_step(tensors, start, frozen, params, normals)
         if st.applied_steps == 0:
             return done('every step was rejected (non-finite loss or gradient); map unchanged')
         final = tuple(t.detach() for t in tensors)
