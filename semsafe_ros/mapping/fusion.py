@@ -526,9 +526,9 @@ class GaussianFusion:
         if H is None:
             return 0.0
         n_prior = len(pids)
-        if n_prior:
-            j = np.minimum(np.searchsorted(self._prior_ids, pids), max(len(self._prior_ids) - 1, 0))
-            ok = (len(self._prior_ids) > 0) & (self._prior_ids[j] == pids)
+        if n_prior and len(self._prior_ids):  # (the prior may have been pruned to nothing)
+            j = np.minimum(np.searchsorted(self._prior_ids, pids), len(self._prior_ids) - 1)
+            ok = self._prior_ids[j] == pids
             self.prior.info[j[ok]] += H[:n_prior][ok]
         idx = self._lookup(keys)
         ok = idx >= 0
