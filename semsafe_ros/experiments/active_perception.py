@@ -213,7 +213,7 @@ class _Maps:
 
     def __init__(self, s: Settings, bounds):
         from semsafe_ros.control.planner import GridParams, OccupancyGrid
-        from semsafe_ros.map import PositionUncertainty
+        from semsafe_ros.map import GaussianMap, PositionUncertainty
         from semsafe_ros.safety.barrier import BarrierParams
         self.s = s
         self.unc = PositionUncertainty(reg=s.reg)
@@ -222,7 +222,8 @@ class _Maps:
         gp = GridParams(resolution=0.1, z_min=OBSTACLE_Z[0], z_max=OBSTACLE_Z[1],
                         opacity_min=0.1, robot_radius=s.robot_radius, inflation_margin=0.1)
         lo, hi = bounds
-        self.grid = OccupancyGrid.from_map(_empty_map(), gp, bounds=(lo[0], lo[1], hi[0], hi[1]))
+        self.grid = OccupancyGrid.from_map(GaussianMap.empty(), gp,
+                                           bounds=(lo[0], lo[1], hi[0], hi[1]))
         self._in_grid = None
         self.gmap = None
         self.barrier = None
@@ -236,11 +237,6 @@ class _Maps:
             self.grid.remove(*self._in_grid)
         self._in_grid = (obs.means.copy(), obs.opacity.copy())
         self.grid.add(*self._in_grid)
-
-
-def _empty_map():
-    from semsafe_ros.map import GaussianMap
-    return GaussianMap.empty()
 
 
 def _path_ahead(path: Optional[np.ndarray], xy, horizon: float, z: float) -> Optional[np.ndarray]:
