@@ -25,7 +25,7 @@ def main(argv=None):
     from semsafe_ros.bench.barrier import default_splat
     from semsafe_ros.bench.common import machine
     from semsafe_ros.map.ply import read_ply
-    from semsafe_ros.ros.barrier_node import changed_rows
+    from semsafe_ros.safety.barrier import changed_rows
     from semsafe_ros.ros.latency import tiled_plant
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     plant = read_ply(default_splat())

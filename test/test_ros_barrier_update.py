@@ -29,7 +29,7 @@ def _grown(gmap, rng, n_new=2000, n_moved=300):
 
 
 def test_changed_rows(plant_map):
-    from semsafe_ros.ros.barrier_node import changed_rows
+    from semsafe_ros.safety.barrier import changed_rows
     rng = np.random.default_rng(0)
     base = plant_map.copy()
     base.kappa = np.ones(len(base))

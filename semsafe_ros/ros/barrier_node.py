@@ -177,7 +177,7 @@ class BarrierNode(Node):
 
     def process_map(self, msg: PointCloud2):
         """Decode, (re)index, swap in. Called on the worker thread (tests call it directly)."""
-        from ..safety.barrier import SafetyBarrier
+        from ..safety.barrier import SafetyBarrier, changed_rows
         t0 = time.perf_counter()
         old_map, old_barrier, _ = self.current
         try:
@@ -399,28 +399,6 @@ class _Current(NamedTuple):
 
 
 # the map fields the barrier reads: a row whose any of these differs has changed
-_BARRIER_FIELDS = ('means', 'quats', 'log_scales', 'opacity_logits', 'kappa', 'info')
-
-
-def changed_rows(old, new):
-    """Indices of the rows of ``old`` that differ in ``new`` (barrier fields only),
-    or None when ``new`` does not extend ``old`` (fewer rows, or a barrier field
-    present in one map and not the other): then the barrier must be rebuilt."""
-    n_old = len(old)
-    if len(new) < n_old:
-        return None
-    diff = np.zeros(n_old, bool)
-    for name in _BARRIER_FIELDS:
-        a, b = getattr(old, name), getattr(new, name)
-        if (a is None) != (b is None):
-            return None
-        if a is None:
-            continue
-        d = a != b[:n_old]
-        diff |= d.reshape(n_old, -1).any(axis=1)
-    return np.nonzero(diff)[0]
-
-
 def _point(p):
     from geometry_msgs.msg import Point
     return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))

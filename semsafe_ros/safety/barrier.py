@@ -155,6 +155,29 @@ def _opaque(gmap: GaussianMap, rows: np.ndarray, opacity_min: float) -> np.ndarr
     return sigmoid(gmap.opacity_logits[rows]) >= opacity_min
 
 
+# the map fields the barrier reads: a change anywhere else needs no index update
+BARRIER_FIELDS = ('means', 'quats', 'log_scales', 'opacity_logits', 'kappa', 'info')
+
+
+def changed_rows(old, new):
+    """Indices of the rows of ``old`` that differ in ``new`` (barrier fields only),
+    or None when ``new`` does not extend ``old`` (fewer rows, or a barrier field
+    present in one map and not the other): then the barrier must be rebuilt."""
+    n_old = len(old)
+    if len(new) < n_old:
+        return None
+    diff = np.zeros(n_old, bool)
+    for name in BARRIER_FIELDS:
+        a, b = getattr(old, name), getattr(new, name)
+        if (a is None) != (b is None):
+            return None
+        if a is None:
+            continue
+        d = a != b[:n_old]
+        diff |= d.reshape(n_old, -1).any(axis=1)
+    return np.nonzero(diff)[0]
+
+
 class SafetyBarrier:
     """h_s over a Gaussian map with a certified-culling index (see module doc)."""
 
