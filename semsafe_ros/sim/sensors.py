@@ -125,7 +125,28 @@ class Frame:
     intrinsics: CameraIntrinsics
 
 
-class RaycastCamera:
+class _SimCamera:
+    """What the simulated cameras share: the pose check, the per-frame noise generator and
+    rendering from a base pose."""
+
+    @staticmethod
+    def _pose(T_world_camera) -> np.ndarray:
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError('camera pose must be a finite 4x4 matrix')
+        return T
+
+    def _rng(self, frame_index: int) -> np.random.Generator:
+        """The depth noise generator of one frame, seeded by ``(seed, frame_index)``."""
+        return np.random.default_rng(np.random.SeedSequence([self.seed, int(frame_index), 11]))
+
+    def render_from_base(self, T_world_base: np.ndarray, mount: CameraMount = None,
+                         frame_index: int = 0) -> Frame:
+        mount = mount or CameraMount()
+        return self.render(np.asarray(T_world_base) @ mount.T_base_camera(), frame_index)
+
+
+class RaycastCamera(_SimCamera):
     """RGB, depth and class-id images of a :class:`TriMesh` from any camera pose."""
 
     def __init__(self, mesh: TriMesh, intrinsics: CameraIntrinsics = None,
@@ -155,9 +176,7 @@ class RaycastCamera:
         The depth noise draws from a generator seeded by ``(seed, frame_index)``,
         so a frame is reproducible whoever asks for it (in-process or node).
         """
-        T = np.asarray(T_world_camera, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError('camera pose must be a finite 4x4 matrix')
+        T = self._pose(T_world_camera)
         K = self.intrinsics
         dirs_w = self._dirs @ T[:3, :3].T
         rays = np.hstack([np.broadcast_to(T[:3, 3], dirs_w.shape), dirs_w]).astype(np.float32)
@@ -172,18 +191,13 @@ class RaycastCamera:
         shade = 0.45 + 0.35 * cos_inc + 0.2 * np.abs(n @ self._light)
         rgb = np.clip(self._colour[prim] * shade[:, None], 0.0, 1.0)
         rgb[miss] = 0.0
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(frame_index), 11]))
+        rng = self._rng(frame_index)
         shape = (K.height, K.width)
         depth = self.noise.apply(t.reshape(shape), cos_inc.reshape(shape), rng)
         return Frame(rgb=(rgb.reshape(K.height, K.width, 3) * 255).round().astype(np.uint8),
                      depth=depth.astype(np.float32), class_id=self._class[prim].reshape(shape),
                      depth_exact=t.reshape(shape).astype(np.float32), T_world_camera=T,
                      intrinsics=K)
-
-    def render_from_base(self, T_world_base: np.ndarray, mount: CameraMount = None,
-                         frame_index: int = 0) -> Frame:
-        mount = mount or CameraMount()
-        return self.render(np.asarray(T_world_base) @ mount.T_base_camera(), frame_index)
 
 
 def backproject(frame: Frame, use_exact: bool = False) -> np.ndarray:
@@ -195,7 +209,7 @@ def backproject(frame: Frame, use_exact: bool = False) -> np.ndarray:
     return d @ frame.T_world_camera[:3, :3].T + frame.T_world_camera[:3, 3]
 
 
-class SplatCamera:
+class SplatCamera(_SimCamera):
     """RGB, depth and class-id images of a ground-truth splat, with the project's renderer
     (:func:`semsafe_ros.render.splat.render_map`, alpha compositing; torch, CUDA when present).
 
@@ -221,9 +235,7 @@ class SplatCamera:
 
     def render(self, T_world_camera: np.ndarray, frame_index: int = 0) -> Frame:
         from semsafe_ros.render.splat import render_map
-        T = np.asarray(T_world_camera, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError('camera pose must be a finite 4x4 matrix')
+        T = self._pose(T_world_camera)
         K = self.intrinsics
         r = render_map(self.gmap, self._cam, T, return_pairs=True)
         rgb = r.color.detach().cpu().numpy()
@@ -236,13 +248,8 @@ class SplatCamera:
             order = np.argsort(w)              # the last write per pixel is its heaviest pair
             cls[px[order]] = self._class[g[order]]
         exact = np.where(depth > 0, depth, np.inf)
-        rng = np.random.default_rng(np.random.SeedSequence([self.seed, int(frame_index), 11]))
+        rng = self._rng(frame_index)
         noisy = self.noise.apply(exact, np.ones_like(exact), rng)
         return Frame(rgb=(np.clip(rgb, 0, 1) * 255).round().astype(np.uint8),
                      depth=noisy.astype(np.float32), class_id=cls.reshape(K.height, K.width),
                      depth_exact=exact.astype(np.float32), T_world_camera=T, intrinsics=K)
-
-    def render_from_base(self, T_world_base: np.ndarray, mount: CameraMount = None,
-                         frame_index: int = 0) -> Frame:
-        mount = mount or CameraMount()
-        return self.render(np.asarray(T_world_base) @ mount.T_base_camera(), frame_index)
