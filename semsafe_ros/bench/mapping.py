@@ -150,7 +150,7 @@ def run(args):
         model = PositionUncertainty()
         f = GaussianFusion(FusionParams())
         traces, probe = [], None
-        for k, i in enumerate(seq.indices(args.stride)[:12]):
+        for i in seq.indices(args.stride)[:12]:
             fr = seq.frame(i)
             f.integrate(fr.rgb, fr.depth, cam, fr.cam_to_world)
             g = f.map
@@ -168,7 +168,8 @@ def run(args):
         info_tr = np.trace(g.info, axis1=1, axis2=2)
         out['uncertainty']['final_trace_quantiles'] = np.quantile(tr, [0.1, 0.5, 0.9]).tolist()
         # "Edges of what was seen": Gaussians with few fused samples nearest to the unseen.
-        few = fusion.s['hits'][fusion._map_rows] <= np.quantile(fusion.s['hits'][fusion._map_rows], 0.1)
+        hits = fusion.s['hits'][fusion._map_rows]
+        few = hits <= np.quantile(hits, 0.1)
         out['uncertainty']['median_trace_least_seen_10pct'] = float(np.median(tr[few]))
         out['uncertainty']['median_trace_rest'] = float(np.median(tr[~few]))
         out['uncertainty']['zero_info_fraction'] = float((info_tr <= 0).mean())
