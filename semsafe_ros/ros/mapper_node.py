@@ -281,7 +281,7 @@ class GaussianMapperNode(Node):
         """Resolve refine.mode auto (CUDA present?) and create the refiner, or turn it off."""
         from ..mapping.refine import MapRefiner, _cuda_available
         params, self.refine_params = self.refine_params, None
-        if self._p['refine.mode'].strip().lower() == 'auto':
+        if not params.enabled:  # refine.mode auto (always is enabled, never has no params)
             params.enabled = _cuda_available()
         if params.enabled:
             self.refiner = MapRefiner(params)
