@@ -145,10 +145,6 @@ class RefineParams:
             raise ValueError(f'refine: need min_logit < max_logit, got {self.min_logit}, '
                              f'{self.max_logit}')
 
-    @classmethod
-    def field_names(cls) -> List[str]:
-        return [f.name for f in fields(cls)]
-
 
 @dataclass
 class Keyframe:
