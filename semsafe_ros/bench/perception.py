@@ -96,7 +96,7 @@ def run(args):
     import torch
 
     from semsafe_ros.bench.common import machine
-    from semsafe_ros.cli.info import parse_size
+    from semsafe_ros.cli import parse_size
     from semsafe_ros.perception import MaskParams, PerceptionParams, PerceptionUtility
     from semsafe_ros.render.splat import default_device
     if args.threads:

@@ -45,7 +45,7 @@ def run(args):
     import torch
 
     from semsafe_ros.bench.common import machine
-    from semsafe_ros.cli.info import parse_size
+    from semsafe_ros.cli import parse_size
     from semsafe_ros.mapping.evaluation import (heldout_depth_error, surface_accuracy,
                                                 tsdf_reconstruction)
     from semsafe_ros.mapping.frames import Frame, RGBDSequence

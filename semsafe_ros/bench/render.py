@@ -84,7 +84,7 @@ def _scenes(args):
 
 def bench_timings(args, device) -> list:
     import torch
-    from semsafe_ros.cli.info import parse_size
+    from semsafe_ros.cli import parse_size
     from semsafe_ros.render import PinholeCamera, map_tensors, render
     from semsafe_ros.render.information import information_utility, position_information
     from semsafe_ros.render.splat import T_MIN

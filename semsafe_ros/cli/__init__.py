@@ -32,6 +32,21 @@ def strict_json(obj) -> str:
     return json.dumps(clean(obj), allow_nan=False)
 
 
+def parse_size(s: str, what: str = '--size', max_pixels: int = 64_000_000):
+    """'WxH' -> (W, H) positive ints (image sizes on the command line); ``what`` names the flag
+    in the error."""
+    parts = str(s).lower().split('x')
+    try:
+        w, h = (int(v) for v in parts)
+    except ValueError:
+        raise ValueError(f'{what} must be WxH (e.g. 80x60), got {s!r}') from None
+    if len(parts) != 2 or w < 1 or h < 1:
+        raise ValueError(f'{what} must be WxH with positive integers, got {s!r}')
+    if w * h > max_pixels:
+        raise ValueError(f'{what} {s!r} out of range (at most {max_pixels} pixels)')
+    return w, h
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='semsafe',

@@ -45,17 +45,6 @@ def add_parser(sub):
     return p
 
 
-def parse_size(s: str, what: str):
-    parts = str(s).lower().split('x')
-    try:
-        w, h = (int(v) for v in parts)
-    except ValueError:
-        raise ValueError(f'{what} must be WxH (e.g. 80x60), got {s!r}') from None
-    if len(parts) != 2 or w < 1 or h < 1:
-        raise ValueError(f'{what} must be WxH with positive integers, got {s!r}')
-    return w, h
-
-
 def parse_numbers(s: str, n: int, what: str):
     import math
     try:
@@ -110,6 +99,7 @@ def run(args):
     from semsafe_ros.render.camera import PinholeCamera
 
     pose = parse_numbers(args.pose, 4, '--pose')
+    from semsafe_ros.cli import parse_size
     res = parse_size(args.resolution, '--resolution')
     sw, sh = parse_size(args.sensor_size, '--sensor-size')
     camera = PinholeCamera.from_intrinsics_string(args.intrinsics, sw, sh)

@@ -88,7 +88,7 @@ def refine_params(args):
         if getattr(args, flag) is not None:
             kw[name] = getattr(args, flag)
     if args.refine_resolution:
-        from semsafe_ros.cli.info import parse_size
+        from semsafe_ros.cli import parse_size
         kw['width'], kw['height'] = parse_size(args.refine_resolution, '--refine-resolution')
     return RefineParams(**kw)
 

@@ -29,16 +29,6 @@ def add_parser(sub):
     return p
 
 
-def parse_size(s: str):
-    try:
-        w, h = (int(v) for v in s.lower().split('x'))
-    except ValueError:
-        raise ValueError(f'--size must be WxH, e.g. 640x480, got {s!r}') from None
-    if w < 1 or h < 1 or w * h > 64_000_000:
-        raise ValueError(f'--size {s!r} out of range')
-    return w, h
-
-
 def _floats(s: str, what: str, counts):
     try:
         v = [float(x) for x in s.split(',')]
@@ -82,6 +72,7 @@ def run(args):
     from semsafe_ros.map import read_ply
     from semsafe_ros.render import PinholeCamera, look_at, parse_pose, render_map
 
+    from semsafe_ros.cli import parse_size
     w, h = parse_size(args.size)
     cam = (PinholeCamera.primesense(w, h) if args.intrinsics is None
            else PinholeCamera.from_intrinsics_string(args.intrinsics, w, h))
