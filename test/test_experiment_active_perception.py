@@ -170,6 +170,7 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     assert by['safety-only']['perception_rows'] == 0
     assert by['ours']['perception_rows'] > 0            # the utility gave rows
     assert np.isfinite(by['ours']['mean_h_p'])
+    assert by['ours']['perception_periods'] > 0 and 0 < by['ours']['row_share'] <= 1
     assert by['caap']['perception_rows'] > 0
     table = (out / 'table.md').read_text()
     assert 'goal time [s]' in table and 'caap' in table and 'Targets' in table
@@ -294,3 +295,83 @@ def test_paired_report_compares_runs_both_reached():
     _, _, notes = ap.tables(ap.Settings(kinds=('room',), seeds=4, methods=('ours', 'safety-only')),
                             trials)
     assert 'Per run' in notes and 'runs both reached' in notes
+
+
+def _value(info, grad, masked=5):
+    from semsafe_ros.perception.utility import PerceptionValue
+    return PerceptionValue(info=info, h_p=info - 0.2, grad_pose=np.asarray(grad, float),
+                           masked=masked, visible=masked, rendered=masked, time_ms=0.0)
+
+
+def test_an_evaluation_without_information_gives_no_row():
+    """skip_empty_rows (default): no masked Gaussian, or I = 0 with a zero gradient, is no
+    row; I > 0 or a non-zero gradient is; skip_empty_rows=False sends every row as before."""
+    s, old = ap.Settings(), ap.Settings(skip_empty_rows=False)
+    assert s.skip_empty_rows
+    assert ap.ours_row(_value(0.0, np.zeros(4)), s) is None
+    assert ap.ours_row(_value(0.0, np.zeros(4), masked=0), s) is None
+    h_p, grad = ap.ours_row(_value(0.0, [0, 0, 0, 0.3]), s)   # on the edge of the view
+    assert h_p == pytest.approx(-0.2) and grad[3] == 0.3
+    h_p, _ = ap.ours_row(_value(0.5, np.zeros(4)), s)
+    assert h_p == pytest.approx(0.3)
+    h_p, grad = ap.ours_row(_value(0.0, np.zeros(4)), old)     # the old behaviour
+    assert h_p == pytest.approx(-0.2) and not grad.any()
+
+
+def test_utility_looking_away_from_the_mask_gives_no_row():
+    """The real utility: a wall on the path behind the camera (I = 0, zero gradient) and a
+    path far from every Gaussian (no masked one) give no row; facing the wall gives one."""
+    from semsafe_ros.perception.utility import PerceptionParams, PerceptionUtility
+    from semsafe_ros.render.synthetic import plane_map
+    torch = pytest.importorskip('torch')
+    torch.set_num_threads(1)
+    g = plane_map((2.0, 0.0, 0.0), (0, 1, 0), (0, 0, 1), 1.0, 1.0, 0.08, thickness=0.005,
+                  rng=np.random.default_rng(0))
+    g.info = np.zeros((len(g), 3, 3))
+    s = ap.Settings()
+    u = PerceptionUtility(g, params=PerceptionParams(resolution=(40, 30), reg=s.reg,
+                                                     info_threshold=s.info_threshold))
+    along = np.array([[1.7, -0.5, 0.0], [1.7, 0.5, 0.0]])
+    facing = u.evaluate([0, 0, 0, 0.0], path=along)
+    away = u.evaluate([0, 0, 0, np.pi], path=along)
+    far = u.evaluate([0, 0, 0, 0.0], path=np.array([[-5.0, 5.0, 0.0], [-6.0, 5.0, 0.0]]))
+    assert facing.info > 0 and ap.ours_row(facing, s) is not None
+    assert away.masked > 0 and away.info == 0.0 and ap.ours_row(away, s) is None
+    assert far.masked == 0 and ap.ours_row(far, s) is None
+    assert ap.ours_row(away, ap.Settings(skip_empty_rows=False))[0] == pytest.approx(
+        -s.info_threshold)
+
+
+def test_empty_evaluations_leave_the_qp_without_a_perception_row(monkeypatch):
+    """In the loop: an evaluation without information is no row (h_p nan, not binding, row
+    share 0); with skip_empty_rows=False the same evaluation is a slack-only row, h_p = -I_c."""
+    from semsafe_ros.perception import utility
+
+    def empty(self, pose, path=None, ids=None, gradient=True):
+        return utility.PerceptionValue(info=0.0, h_p=-self.params.info_threshold,
+                                       grad_pose=np.zeros(4), masked=0, visible=0, rendered=0,
+                                       time_ms=0.0)
+    monkeypatch.setattr(utility.PerceptionUtility, 'evaluate', empty)
+    s = ap.Settings.quick(steps=12, perception_every=3)
+    tr = ap.run_trial(s, 'room', 0, 'ours')
+    sm = tr.summary
+    assert sm['perception_periods'] == 4 and sm['empty_rows_skipped'] == 4
+    assert sm['row_share'] == 0.0 and sm['perception_rows'] == 0
+    assert np.isnan(tr.h_p).all() and not tr.binding.any() and math.isnan(sm['mean_h_p'])
+    old = ap.run_trial(ap.Settings.quick(steps=12, perception_every=3, skip_empty_rows=False),
+                       'room', 0, 'ours')
+    assert old.summary['row_share'] == 1.0 and old.summary['empty_rows_skipped'] == 0
+    assert old.summary['perception_rows'] == 12
+    assert old.summary['mean_h_p'] == pytest.approx(-s.info_threshold)
+
+
+def test_row_share_in_the_summary_and_table():
+    tr = _trial('room', 0, 'ours', 10.0)
+    assert math.isnan(tr.summary['row_share'])          # no periods recorded
+    tr.period_rows = np.array([True, False, True, True])
+    assert ap.summarise_trial(tr)['row_share'] == pytest.approx(0.75)
+    tr.summary = ap.summarise_trial(tr)
+    table, _, notes = ap.tables(ap.Settings(kinds=('room',), seeds=1, methods=('ours',)), [tr])
+    assert 'row share' in table.splitlines()[0]
+    assert '| 0.75 |' in next(line for line in table.splitlines() if '| ours |' in line)
+    assert 'row share: fraction of the perception periods' in notes

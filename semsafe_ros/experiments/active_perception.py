@@ -143,6 +143,16 @@ class Settings:
     # Gaussian is always near the path and the trigger never closes (docs/simulator.md).
     # Gaussians without normals count as facing.
     trigger_facing: bool = False
+    # No perception row in a period whose evaluation carries no information: for ours, no
+    # masked Gaussian (|G_Omega| = 0) or I = 0 with a zero pose gradient (nothing of the mask
+    # in view). Such a row reads h_p = -I_c with d h_p / d pose = 0: the QP can only meet it
+    # by the slack, it never changes u, yet it was counted as binding and pulled mean h_p
+    # down by I_c. True: the period has no row (h_p nan, binding False) and the trial reports
+    # the share of periods with a row (row_share); False: the row is sent as before (the runs
+    # before this setting). CAAP follows the same rule on its own: where its field is empty
+    # (|grad I| <= CaapParams.min_gradient, n undefined) CaapValue.row() is None whatever this
+    # is, as it always was.
+    skip_empty_rows: bool = True
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     seed: int = 0
@@ -279,6 +289,26 @@ class Trial:
     map_size: int
     dropped: List[str] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
+    # (P,) bool, one per perception period (every perception_every-th step of a perception
+    # method): whether that period's evaluation gave a row (empty for safety-only)
+    period_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    empty_rows: int = 0           # periods whose row skip_empty_rows dropped (no information)
+
+
+def is_empty(value) -> bool:
+    """Whether ours' evaluation (a PerceptionValue) carries no information: no masked
+    Gaussian, or I = 0 with an all-zero pose gradient (h_p = -I_c, a row only the slack
+    meets)."""
+    grad = np.asarray(value.grad_pose, float)
+    return value.masked == 0 or (value.info == 0.0 and not np.any(grad))
+
+
+def ours_row(value, s: Settings):
+    """The perception row (h_p, grad) ours sends for ``value``, or None: no row for an
+    evaluation without information when ``s.skip_empty_rows``."""
+    if s.skip_empty_rows and is_empty(value):
+        return None
+    return value.row()
 
 
 class _Maps:
@@ -409,11 +439,17 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         util = PerceptionUtility(maps.gmap.subset(near), camera=cam, mount=p_mount,
                                  noise=info_noise, params=p_params,
                                  min_rho_fn=maps.barrier.min_rho)
-        return util.evaluate(pose, path=path).row()
+        value = util.evaluate(pose, path=path)
+        out = ours_row(value, s)
+        if out is None:
+            counts['empty'] += 1
+        return out
 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
     failures, goal_t, row, perception_errors = 0, math.inf, None, 0
+    counts = {'empty': 0}   # ours: periods without a row for want of information
+    periods = []            # per perception period: a row or not
     caap_value = None   # CAAP: the last evaluation; its row_at(pose) each step in between
     sigma = normalised_uncertainty(maps.gmap, maps.unc)
     back = int(round(s.stall_time / s.dt))   # steps in the stall window
@@ -443,6 +479,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                     progress(f'{NAME}: {kind} {seed} {method}: perception failed ({e}); '
                              'no perception row until it succeeds')
             PMS.append(1e3 * (time.perf_counter() - tp))
+            periods.append(row is not None)
         elif caap_value is not None:   # CAAP between refreshes: n held, h_p at this heading
             row = caap_value.row_at(pose)
         r = ctrl.step(x, u_ref, bv, perception=row)
@@ -468,7 +505,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                np.array(D), np.array(B, bool), np.array(U), np.array(UR), np.array(CL),
                np.array(SG), math.isfinite(goal_t), goal_t, world.collided, failures,
                nominal.planner.replans, np.array(PMS), np.array(MMS),
-               time.perf_counter() - t_wall, len(maps.gmap), dropped)
+               time.perf_counter() - t_wall, len(maps.gmap), dropped,
+               period_rows=np.array(periods, bool), empty_rows=counts['empty'])
     tr.summary = summarise_trial(tr)
     tr.summary['perception_errors'] = perception_errors
     tr.summary['plan_fallbacks'] = nominal.planner.fallbacks   # plans on the plain inflation
@@ -527,6 +565,10 @@ def summarise_trial(tr: Trial) -> dict:
         'mean_h_s': float(np.mean(tr.h_s)), 'min_h_s': float(np.min(tr.h_s)),
         'mean_h_p': float(np.mean(hp)) if len(hp) else math.nan,
         'perception_rows': int(len(hp)),
+        # share of the perception periods whose evaluation gave a row (nan: no periods)
+        'row_share': float(np.mean(tr.period_rows)) if len(tr.period_rows) else math.nan,
+        'perception_periods': int(len(tr.period_rows)),
+        'empty_rows_skipped': int(tr.empty_rows),
         'binding_fraction': float(np.mean(tr.binding)) if len(tr.binding) else 0.0,
         'relaxed_fraction': float(np.mean(tr.delta > 1e-6)) if len(tr.delta) else 0.0,
         # steps where the QP drove > 0.05 m/s slower than the nominal (a barrier row binding)
@@ -614,6 +656,8 @@ def tables(s: Settings, trials: List[Trial]):
                  'mean_h_s': _median([r['mean_h_s'] for r in tm]),
                  'mean_h_p': _median([r['mean_h_p'] for r in tm]) if m != 'safety-only'
                  else math.nan,
+                 'row_share': _median([r.get('row_share', math.nan) for r in tm])
+                 if m != 'safety-only' else math.nan,
                  'reached': sum(r['reached'] for r in tm), 'n': len(tm),
                  'collisions': sum(r['collided'] for r in tm),
                  'min_clearance': float(min(r['min_clearance'] for r in tm)),
@@ -621,17 +665,24 @@ def tables(s: Settings, trials: List[Trial]):
                  'sigma': _median([r['mean_sigma_near'] for r in tm])}
             agg[(kind, m)] = a
             rows.append([kind, m, a['goal_time'], a['path_length'], a['mean_speed'], a['mean_h_s'],
-                         a['mean_h_p'], f'{a["reached"]}/{a["n"]}', a['collisions'],
+                         a['mean_h_p'], a['row_share'], f'{a["reached"]}/{a["n"]}', a['collisions'],
                          a['min_clearance'], a['binding'], a['sigma']])
     table = markdown_table(['scenes', 'method', 'goal time [s]', 'path length [m]',
-                            'mean speed [m/s]', 'mean h_s', 'mean h_p', 'reached', 'collisions',
-                            'min clearance [m]', 'perception binding', 'sigma near'], rows)
+                            'mean speed [m/s]', 'mean h_s', 'mean h_p', 'row share', 'reached',
+                            'collisions', 'min clearance [m]', 'perception binding',
+                            'sigma near'], rows)
     lines = [f'Medians over {s.seeds} seed(s) per scene kind (seeds {s.seed}..'
              f'{s.seed + s.seeds - 1}); a run that does not reach the goal within '
              f'{s.steps * s.dt:g} s counts as an infinite goal time (shown as —). '
              'mean h_p: the held perception barrier of the method over the steps with a row '
              '(ours: I - I_c; CAAP: <heading, n> - cos 45 deg; not comparable in scale). '
-             'perception binding: fraction of steps where the perception row is active in '
+             'row share: fraction of the perception periods (every '
+             f'{s.perception_every} steps) with a row'
+             + (' (a period whose evaluation has no information, ours: no masked Gaussian or '
+                'I = 0 with a zero gradient, CAAP: grad I = 0, has none)'
+                if s.skip_empty_rows else
+                ' (ours sends its row also without information: skip_empty_rows=False)')
+             + '. perception binding: fraction of steps where the perception row is active in '
              'the QP. sigma near: mean normalised position std (1 = prior) of the map\'s '
              'Gaussians within 1.5 m of the robot.', '']
     lines.append('Targets (issue 8): goal time at least 30% below safety-only and at least 10% '
@@ -680,6 +731,14 @@ def paired_report(results) -> str:
         if 'slowed_fraction' in rs[0]:
             line += f', median slowed_fraction {_median([r["slowed_fraction"] for r in rs]):.3f}'
         if m != 'safety-only':
+            hp = [r['mean_h_p'] for r in rs if np.isfinite(r.get('mean_h_p', math.nan))]
+            if hp:
+                line += f', median mean h_p {_median(hp):.3g}'
+            share = [r['row_share'] for r in rs if np.isfinite(r.get('row_share', math.nan))]
+            if share:
+                line += f', median row share {_median(share):.2f}'
+            line += (', median binding '
+                     f'{_median([r.get("binding_fraction", math.nan) for r in rs]):.2f}')
             both, only_m, only_s = [], 0, 0
             for (kind, seed, mm), r in by.items():
                 ref = by.get((kind, seed, 'safety-only'))
@@ -693,6 +752,13 @@ def paired_report(results) -> str:
                 line += (f'; goal time / safety-only\'s in the {len(both)} runs both reached: '
                          f'median {_median(both):.2f} (range {min(both):.2f}-{max(both):.2f})')
             line += f'; reached where safety-only did not: {only_m}, the reverse: {only_s}'
+            if m == 'ours':   # and against CAAP, run by run
+                vs = [r['goal_time'] / by[(k[0], k[1], 'caap')]['goal_time']
+                      for k, r in by.items() if k[2] == 'ours' and (k[0], k[1], 'caap') in by
+                      and r['reached'] and by[(k[0], k[1], 'caap')]['reached']]
+                if vs:
+                    line += (f'; goal time / CAAP\'s in the {len(vs)} runs both reached: median '
+                             f'{_median(vs):.2f} (range {min(vs):.2f}-{max(vs):.2f})')
         lines.append(line)
     return '\n'.join(lines)
 
