@@ -214,7 +214,7 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
                     al = math.exp(e) * o
                     if al < ALPHA_MIN:
                         continue
-                    tau = -math.log1p(-min(al, ALPHA_MAX))
+                    tau = neg_log1m(min(al, ALPHA_MAX))
                     r = col + base
                     out[r, 0] += tau
                     out[r, 1] += z * tau
@@ -298,9 +298,82 @@ def composite(total, B, npix, bg):
     return vol, pix
 
 
-@njit(cache=True, nogil=True)
+# ---- erf, -log(1 - a) and (1 - e^-x) / x, to a few ulp but cheaper than libm's -------------
+# The occlusion factors, the point scatter and the adjoint are bound by libm's erf and log1p
+# (20-30 ns a call on the benchmark machine against 5 ns for exp; docs/perception.md, "Speed").
+
+_ERF_H = 64.0        # table nodes x_j = j / 64 on [0, 6]; erf(x) rounds to 1 for x >= 5.93
+_ERF_END = 6.0
+
+
+def _erf_taylor_table(h=_ERF_H, end=_ERF_END, order=7):
+    """Row j: erf(x_j) and the Taylor coefficients erf^(k)(x_j) / k!, k = 1..order, at
+    x_j = j / h, from erf^(k)(x) = 2/sqrt(pi) (-1)^(k-1) H_(k-1)(x) e^(-x^2) (H the
+    physicists' Hermite polynomials, by their recurrence). With |x - x_j| <= 1 / (2 h) the
+    next term is below 1e-19, so the polynomial is as exact as its float64 rounding."""
+    n = int(end * h) + 1
+    T = np.zeros((n, order + 1))
+    for j in range(n):
+        x = j / h
+        Hm = [1.0, 2.0 * x]
+        for m in range(1, order):
+            Hm.append(2.0 * x * Hm[m] - 2.0 * m * Hm[m - 1])
+        g = 2.0 / math.sqrt(math.pi) * math.exp(-x * x)
+        T[j, 0] = math.erf(x)
+        for k in range(1, order + 1):
+            T[j, k] = g * (-1.0) ** (k - 1) * Hm[k - 1] / math.factorial(k)
+    return T
+
+
+_ERF_TABLE = _erf_taylor_table()
+
+
+@njit(cache=True, nogil=True, inline='always')
+def erf(x):
+    """erf(x) within 2e-16 of ``math.erf`` (a table of Taylor polynomials; ~4x cheaper)."""
+    ax = abs(x)
+    if ax < _ERF_END:
+        j = int(ax * _ERF_H + 0.5)
+        d = ax - j / _ERF_H
+        r = _ERF_TABLE[j, 7]
+        for k in range(6, -1, -1):
+            r = r * d + _ERF_TABLE[j, k]
+    elif ax >= _ERF_END:
+        r = 1.0
+    else:   # NaN
+        return x
+    return r if x >= 0.0 else -r
+
+
+@njit(cache=True, nogil=True, inline='always')
 def _ndtr(x):
-    return 0.5 * (1.0 + math.erf(x * _INV_SQRT2))
+    return 0.5 * (1.0 + erf(x * _INV_SQRT2))
+
+
+@njit(cache=True, nogil=True, inline='always')
+def neg_log1m(a):
+    """-log(1 - a) for a < 1, to a few ulp like -log1p(-a) (Kahan's log1p through log: the
+    rounding of 1 - a cancels in a / (1 - u))."""
+    u = 1.0 - a
+    if u == 1.0:
+        return a
+    return -math.log(u) * (a / (1.0 - u))
+
+
+# (1 - e^-x) / x = sum_k (-x)^k / (k + 1)!
+_OMEO = np.array([1.0 / math.factorial(k + 1) for k in range(12)])
+
+
+@njit(cache=True, nogil=True, inline='always')
+def one_minus_exp_over(x):
+    """(1 - e^-x) / x for x >= 0 (1 at 0), within 2e-15 relative: its Taylor series below
+    1/8 (12 terms, the rest < 1e-21), the direct form above (rounding eps / x at most)."""
+    if x < 0.125:
+        r = _OMEO[11]
+        for k in range(10, -1, -1):
+            r = _OMEO[k] - x * r
+        return r
+    return (1.0 - math.exp(-x)) / x
 
 
 def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, alpha, d2, a,
@@ -325,8 +398,8 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             mass = o[i] * (2.0 * math.pi) * sd
             m_sq = 2.0 * mass - o[i] * o[i] * math.pi * sd
             wc = 0.25 / (sL * sL)
-            own_big = -math.log1p(-min(mass * wc, ALPHA_MAX))
-            own2_big = -math.log1p(-min(m_sq * wc, ALPHA_MAX))
+            own_big = neg_log1m(min(mass * wc, ALPHA_MAX))
+            own2_big = neg_log1m(min(m_sq * wc, ALPHA_MAX))
         else:
             own_big = 0.0
             own2_big = 0.0
@@ -355,7 +428,7 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
                 own = own_big
                 own2 = own2_big
             else:
-                own = -math.log1p(-min(al, ALPHA_MAX))
+                own = neg_log1m(min(al, ALPHA_MAX))
                 own2 = 2.0 * own
             own = min(own, tb)
             own2 = min(own2, tb2)
@@ -378,10 +451,7 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             # E[exp(-to2 s)] for s uniform on [s_lo, s_hi]
             w = max(s_hi - s_lo, 1e-6)
             x = to2 * w
-            if x < 1e-4:
-                ratio = 1.0 - 0.5 * x
-            else:
-                ratio = -math.expm1(-x) / x
+            ratio = one_minus_exp_over(x)
             T2 = math.exp(-(lam2 + to2 * s_lo)) * ratio   # one exp for exp(-lam2) exp(-to2 s_lo)
             front_frac = 0.5 * (s_lo + s_hi)
             a_in = 1.0 - math.exp(-(1.0 - front_frac) * to)
@@ -845,8 +915,8 @@ def pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix, cols, W
                 yy = int(y0) + dy
                 if not (xx >= 0 and xx < WL and yy >= 0 and yy < HL):
                     continue
-                tau = -math.log1p(-min(mL * w, ALPHA_MAX))
-                tau2 = -math.log1p(-min(m2L * w, ALPHA_MAX))
+                tau = neg_log1m(min(mL * w, ALPHA_MAX))
+                tau2 = neg_log1m(min(m2L * w, ALPHA_MAX))
                 vol[bb, yy, xx, 0] += tau
                 vol[bb, yy, xx, 1] += tau2
                 vol[bb, yy, xx, 2] += tau * z
