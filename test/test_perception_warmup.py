@@ -32,3 +32,20 @@ def test_nothing_left_to_compile_after_the_warm_up(plant_map, dtype):
     after = _signatures()
     new = {k: after[k] - before.get(k, set()) for k in after}
     assert not any(new.values()), {k: v for k, v in new.items() if v}
+
+
+@pytest.mark.parametrize('preset', [None, 'ACTIVE'])
+def test_importing_the_package_makes_openmp_wait_passively_unless_told(preset):
+    # libgomp (shared by torch and numba) reads OMP_WAIT_POLICY when torch loads it: the
+    # package sets it before any torch import, and leaves a user's own choice alone
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k != 'OMP_WAIT_POLICY'}
+    if preset:
+        env['OMP_WAIT_POLICY'] = preset
+    out = subprocess.run(
+        [sys.executable, '-c', 'import sys, semsafe_ros, os; assert "torch" not in sys.modules;'
+         ' print(os.environ["OMP_WAIT_POLICY"])'],
+        env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == (preset or 'PASSIVE')
