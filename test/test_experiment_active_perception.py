@@ -375,3 +375,12 @@ def test_row_share_in_the_summary_and_table():
     assert 'row share' in table.splitlines()[0]
     assert '| 0.75 |' in next(line for line in table.splitlines() if '| ours |' in line)
     assert 'row share: fraction of the perception periods' in notes
+
+
+def test_runs_without_any_row_are_left_out_of_the_mean_h_p_median():
+    trials = [_trial('room', 0, 'ours', 10.0, h_p=0.3), _trial('room', 1, 'ours', 10.0,
+                                                               h_p=math.nan),
+              _trial('room', 2, 'ours', 10.0, h_p=0.1)]
+    assert math.isnan(trials[1].summary['mean_h_p'])
+    _, _, notes = ap.tables(ap.Settings(kinds=('room',), seeds=3, methods=('ours',)), trials)
+    assert 'median mean h_p 0.2 (met, 1 of 3 runs without any row left out)' in notes

@@ -654,8 +654,11 @@ def tables(s: Settings, trials: List[Trial]):
                  'path_length': _median([r['path_length'] for r in tm]),
                  'mean_speed': _median([r['mean_speed'] for r in tm]),
                  'mean_h_s': _median([r['mean_h_s'] for r in tm]),
-                 'mean_h_p': _median([r['mean_h_p'] for r in tm]) if m != 'safety-only'
+                 # over the runs with a row (a run without any has mean h_p nan)
+                 'mean_h_p': _median([r['mean_h_p'] for r in tm
+                                      if np.isfinite(r['mean_h_p'])]) if m != 'safety-only'
                  else math.nan,
+                 'no_row_runs': sum(not np.isfinite(r['mean_h_p']) for r in tm),
                  'row_share': _median([r.get('row_share', math.nan) for r in tm])
                  if m != 'safety-only' else math.nan,
                  'reached': sum(r['reached'] for r in tm), 'n': len(tm),
@@ -674,7 +677,8 @@ def tables(s: Settings, trials: List[Trial]):
     lines = [f'Medians over {s.seeds} seed(s) per scene kind (seeds {s.seed}..'
              f'{s.seed + s.seeds - 1}); a run that does not reach the goal within '
              f'{s.steps * s.dt:g} s counts as an infinite goal time (shown as —). '
-             'mean h_p: the held perception barrier of the method over the steps with a row '
+             'mean h_p: the held perception barrier of the method over the steps with a row, '
+             'its median over the runs that had one '
              '(ours: I - I_c; CAAP: <heading, n> - cos 45 deg; not comparable in scale). '
              'row share: fraction of the perception periods (every '
              f'{s.perception_every} steps) with a row'
@@ -699,7 +703,10 @@ def tables(s: Settings, trials: List[Trial]):
             parts.append(_target('vs CAAP', o['goal_time'], c['goal_time'], 0.10))
         if o:
             ok = o['mean_h_p'] >= 0
-            parts.append(f'median mean h_p {o["mean_h_p"]:.3g} ({"met" if ok else "not met"})')
+            none = (f', {o["no_row_runs"]} of {o["n"]} runs without any row left out'
+                    if o['no_row_runs'] else '')
+            parts.append(f'median mean h_p {o["mean_h_p"]:.3g} ({"met" if ok else "not met"}'
+                         f'{none})')
         if parts:
             lines.append(f'- {kind}: ' + '; '.join(parts))
     lines += ['', 'Per run (the runs behind the medians):', '']
