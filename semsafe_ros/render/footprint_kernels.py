@@ -386,7 +386,21 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
     K_grad = np.zeros(n)
     K_dir = np.zeros(n)
     amin = max(depth_alpha_min, 1e-10)
-    cs2 = color_sigma ** 2
+    inv_cs2 = 1.0 / color_sigma ** 2
+    # per read pixel (a few hundred, against ~10 samples each): the depth D = U / A of the
+    # rendered surface, 1 / A, the depth term's 1 / sigma_z^2 and the direct term
+    px = np.empty((npix, 4))
+    for cx in range(npix):
+        A = pix[0, cx]
+        okd = A >= amin
+        Asafe = A if okd else 1.0
+        D = pix[1, cx] / Asafe
+        sz = sigma0 + sigma_quad * D * D
+        inv_sz2 = 1.0 / (sz * sz) if okd else 0.0   # ok = 0: no depth term
+        px[cx, 0] = D
+        px[cx, 1] = 1.0 / Asafe
+        px[cx, 2] = inv_sz2
+        px[cx, 3] = inv_sz2 / (Asafe * Asafe)
     for i in prange(n):
         zg = zi[i]
         bi = math.floor((math.log(zg) - lz0) * scale)
@@ -422,8 +436,6 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             tz2 = vol[r, 4]
             A_after = vol[r, 8]
             U_after = vol[r, 9]
-            A = pix[0, cx]
-            U = pix[1, cx]
             if big:
                 own = own_big
                 own2 = own2_big
@@ -436,18 +448,19 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             to2 = max(tb2 - own2, 0.0)
             has = to > 1e-9
             if has:
-                zm = (tz - own * zg) / to
-                zv = (tz2 - own * zg * zg) / to - zm * zm
-                cm0 = (vol[r, 5] - own * c0) / to
-                cm1 = (vol[r, 6] - own * c1) / to
-                cm2 = (vol[r, 7] - own * c2) / to
+                ito = 1.0 / to
+                zm = (tz - own * zg) * ito
+                zv = (tz2 - own * zg * zg) * ito - zm * zm
+                cm0 = (vol[r, 5] - own * c0) * ito
+                cm1 = (vol[r, 6] - own * c1) * ito
+                cm2 = (vol[r, 7] - own * c2) * ito
             else:
                 zm = zg
                 zv = 0.0
                 cm0, cm1, cm2 = c0, c1, c2
-            zstd = max(math.sqrt(max(zv, 0.0)), 1e-3 * zg)
-            s_lo = _ndtr((zg - zm - ext) / zstd)
-            s_hi = _ndtr((zg - zm + ext) / zstd)
+            izstd = 1.0 / max(math.sqrt(max(zv, 0.0)), 1e-3 * zg)
+            s_lo = _ndtr((zg - zm - ext) * izstd)
+            s_hi = _ndtr((zg - zm + ext) * izstd)
             # E[exp(-to2 s)] for s uniform on [s_lo, s_hi]
             w = max(s_hi - s_lo, 1e-6)
             x = to2 * w
@@ -457,22 +470,17 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             a_in = 1.0 - math.exp(-(1.0 - front_frac) * to)
             U_b = a_in * zm + (1.0 - a_in) * U_after
             A_b = a_in + (1.0 - a_in) * A_after
-            okd = A >= amin
-            Asafe = A if okd else 1.0
-            ok = 1.0 if okd else 0.0
-            D = U / Asafe
             contrast = 0.0
             direct = 0.0
             if use_color:
                 d0 = a_in * (c0 - cm0) + (1.0 - a_in) * (c0 - vol[r, 10])
                 d1 = a_in * (c1 - cm1) + (1.0 - a_in) * (c1 - vol[r, 11])
                 d2c = a_in * (c2 - cm2) + (1.0 - a_in) * (c2 - vol[r, 12])
-                contrast = contrast + (d0 * d0 + d1 * d1 + d2c * d2c) / cs2
+                contrast = contrast + (d0 * d0 + d1 * d1 + d2c * d2c) * inv_cs2
             if use_depth:
-                gD = (zg - U_b - D * (1.0 - A_b)) / Asafe
-                sz = sigma0 + sigma_quad * D * D
-                contrast = contrast + ok * gD * gD / (sz * sz)
-                direct = ok / (Asafe * Asafe * sz * sz)
+                gD = (zg - U_b - px[cx, 0] * (1.0 - A_b)) * px[cx, 1]
+                contrast = contrast + gD * gD * px[cx, 2]
+                direct = px[cx, 3]
             wd = al * al
             wg = wd * d2[k, i]
             sw_d += wd
