@@ -289,8 +289,8 @@ def test_value_only_and_fd_run_compiled_and_equal_the_torch_path():
     assert d0.shape == (0,) and v0 == v1 > 0
 
 
-def test_the_kernels_cheap_erf_log_and_ratio_are_exact_to_a_few_ulp():
-    # the kernels' own erf, -log(1 - a) and (1 - e^-x)/x stand in for libm's (4x cheaper erf)
+def test_the_kernels_cheap_erf_and_ratio_are_exact_to_a_few_ulp():
+    # the kernels' own erf and (1 - e^-x)/x stand in for libm's (a 4x cheaper erf)
     import math
 
     from semsafe_ros.render import footprint_kernels as fk
@@ -303,11 +303,6 @@ def test_the_kernels_cheap_erf_log_and_ratio_are_exact_to_a_few_ulp():
     err = max(abs(fk.erf(float(x)) - math.erf(float(x))) for x in xs)
     assert err <= 2.3e-16, err
     assert math.isnan(fk.erf(float('nan')))
-    # -log(1 - a): relative error a few ulp from 1e-300 up to the kernels' ALPHA_MAX
-    aa = np.concatenate([np.geomspace(1e-300, 0.999, 20001), np.linspace(0.5, 0.99, 2001)])
-    rel = max(abs(fk.neg_log1m(float(a)) + math.log1p(-a)) / -math.log1p(-a) for a in aa)
-    assert rel <= 1e-15, rel
-    assert fk.neg_log1m(0.0) == 0.0
     # (1 - e^-x) / x on both sides of its series' switch at 1/8
     xx = np.concatenate([np.geomspace(1e-300, 700.0, 20001), np.linspace(0.12, 0.13, 1001)])
     rel = max(abs(fk.one_minus_exp_over(float(x)) - (-math.expm1(-x) / x)) / (-math.expm1(-x) / x)

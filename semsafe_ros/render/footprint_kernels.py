@@ -214,7 +214,7 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
                     al = math.exp(e) * o
                     if al < ALPHA_MIN:
                         continue
-                    tau = neg_log1m(min(al, ALPHA_MAX))
+                    tau = -math.log1p(-min(al, ALPHA_MAX))
                     r = col + base
                     out[r, 0] += tau
                     out[r, 1] += z * tau
@@ -298,9 +298,9 @@ def composite(total, B, npix, bg):
     return vol, pix
 
 
-# ---- erf, -log(1 - a) and (1 - e^-x) / x, to a few ulp but cheaper than libm's -------------
-# The occlusion factors, the point scatter and the adjoint are bound by libm's erf and log1p
-# (20-30 ns a call on the benchmark machine against 5 ns for exp; docs/perception.md, "Speed").
+# ---- erf and (1 - e^-x) / x, to a few ulp but cheaper than libm's ---------------------------
+# The occlusion factors were bound by libm's erf (20-30 ns a call on the benchmark machine
+# against 5 ns for exp; docs/perception.md, "Cheaper erf").
 
 _ERF_H = 64.0        # table nodes x_j = j / 64 on [0, 6]; erf(x) rounds to 1 for x >= 5.93
 _ERF_END = 6.0
@@ -348,16 +348,6 @@ def erf(x):
 @njit(cache=True, nogil=True, inline='always')
 def _ndtr(x):
     return 0.5 * (1.0 + erf(x * _INV_SQRT2))
-
-
-@njit(cache=True, nogil=True, inline='always')
-def neg_log1m(a):
-    """-log(1 - a) for a < 1, to a few ulp like -log1p(-a) (Kahan's log1p through log: the
-    rounding of 1 - a cancels in a / (1 - u))."""
-    u = 1.0 - a
-    if u == 1.0:
-        return a
-    return -math.log(u) * (a / (1.0 - u))
 
 
 # (1 - e^-x) / x = sum_k (-x)^k / (k + 1)!
@@ -412,8 +402,8 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             mass = o[i] * (2.0 * math.pi) * sd
             m_sq = 2.0 * mass - o[i] * o[i] * math.pi * sd
             wc = 0.25 / (sL * sL)
-            own_big = neg_log1m(min(mass * wc, ALPHA_MAX))
-            own2_big = neg_log1m(min(m_sq * wc, ALPHA_MAX))
+            own_big = -math.log1p(-min(mass * wc, ALPHA_MAX))
+            own2_big = -math.log1p(-min(m_sq * wc, ALPHA_MAX))
         else:
             own_big = 0.0
             own2_big = 0.0
@@ -440,7 +430,7 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
                 own = own_big
                 own2 = own2_big
             else:
-                own = neg_log1m(min(al, ALPHA_MAX))
+                own = -math.log1p(-min(al, ALPHA_MAX))
                 own2 = 2.0 * own
             own = min(own, tb)
             own2 = min(own2, tb2)
@@ -923,8 +913,8 @@ def pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix, cols, W
                 yy = int(y0) + dy
                 if not (xx >= 0 and xx < WL and yy >= 0 and yy < HL):
                     continue
-                tau = neg_log1m(min(mL * w, ALPHA_MAX))
-                tau2 = neg_log1m(min(m2L * w, ALPHA_MAX))
+                tau = -math.log1p(-min(mL * w, ALPHA_MAX))
+                tau2 = -math.log1p(-min(m2L * w, ALPHA_MAX))
                 vol[bb, yy, xx, 0] += tau
                 vol[bb, yy, xx, 1] += tau2
                 vol[bb, yy, xx, 2] += tau * z
