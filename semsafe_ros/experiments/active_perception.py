@@ -119,6 +119,17 @@ class Settings:
     # 10 (default): a single view leaves a Gaussian a position std of ~1-10 cm instead of
     # ~1-10 mm; at 1 the first view removes all prior uncertainty and uncertainty never
     # limits the safety-only robot (docs/RESULTS.md), so the comparison tests nothing.
+    # Physically (docs/simulator.md, "The information-noise regime"): SensorNoise's per-pixel
+    # sigma_z (1.5 / 2.8 / 4.5 cm at 2 / 3 / 4 m) is that of a low-cost structured-light or
+    # active-stereo sensor at that range, but its pixels are not independent: the depth of
+    # each comes from a 7x7-9x9 matching window (k ~ 7-9 from that alone), and a view's
+    # calibration bias, disparity quantisation and camera pose error are shared by all the
+    # pixels of a footprint. Consecutive frames (0.3 s apart, nearly the same viewpoint)
+    # also share most of that error, which H_i accumulation treats as independent: with ~10
+    # correlated frames k ~ 10 sqrt(10) ~ 30. One view then leaves a Gaussian at 2 / 3 / 4 m
+    # a std of 8 / 17 / 23 cm at k = 10, 18 / 24 / 25 cm at k = 30, 24 / 25 / 25 cm (the
+    # prior's 25) at k = 100 (1 m: 3, 8, 18 cm; scripts/ap_one_view_std.py). Swept: 10, 30,
+    # 100 (docs/simulator.md): no k gave ours a gain; 10 stays the default.
     info_noise_scale: float = 10.0
     # Perception.
     perception_every: int = 3        # perception row evaluated every k-th step, held between
@@ -789,7 +800,9 @@ def _setup_note(s: Settings) -> str:
     model = perception_params_model(s.perception_model).get('model', 'exact')
     c = camera_intrinsics(s)
     hfov = math.degrees(2 * math.atan2(c.width / 2, c.fx))
-    trig = ('a perception row every period' if s.trigger_sigma <= 0 else
+    trig = ('a perception row every period' + (' with information' if s.skip_empty_rows
+                                                else '')
+            if s.trigger_sigma <= 0 else
             f'a perception row only while a Gaussian within {s.trigger_radius} m of the path '
             f'ahead has normalised std >= {s.trigger_sigma}'
             + (' and faces the path' if s.trigger_facing else ''))
