@@ -318,6 +318,19 @@ def test_an_evaluation_without_information_gives_no_row():
     assert h_p == pytest.approx(-0.2) and not grad.any()
 
 
+def test_yaw_only_row_keeps_the_heading_part_of_the_gradient_alone():
+    """ours_position_gradient=False: the row steers the camera only (d h_p / d yaw), as
+    CAAP's default, so driving past what the camera looks at cannot brake the robot."""
+    v = _value(0.4, [-2.4, 0.7, 0.1, 0.9])
+    h_full, g_full = ap.ours_row(v, ap.Settings())
+    h_yaw, g_yaw = ap.ours_row(v, ap.Settings(ours_position_gradient=False))
+    assert h_full == h_yaw == pytest.approx(0.2)
+    np.testing.assert_array_equal(g_full, [-2.4, 0.7, 0.1, 0.9])
+    np.testing.assert_array_equal(g_yaw, [0.0, 0.0, 0.0, 0.9])
+    assert ap.ours_row(_value(0.0, np.zeros(4)), ap.Settings(ours_position_gradient=False)) \
+        is None
+
+
 def test_utility_looking_away_from_the_mask_gives_no_row():
     """The real utility: a wall on the path behind the camera (I = 0, zero gradient) and a
     path far from every Gaussian (no masked one) give no row; facing the wall gives one."""

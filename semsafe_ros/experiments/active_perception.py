@@ -141,6 +141,11 @@ class Settings:
     # direction (False: d h_p / d yaw = <e_perp, n> only). n is itself a central difference of
     # a field with a 1/30 rad sigmoid; its derivative is mostly that sigmoid's edges.
     caap_position_gradient: bool = False
+    # Ours: the row's pose gradient in full (True), or its yaw component alone (False: the
+    # row turns the camera and leaves the speed to the task and the safety row, as CAAP's
+    # default). In full, driving past what the camera looks at lowers I (d h_p / d forward
+    # about -2.4 per m at h_p ~ 0, scripts/ap_trace_rows.py), so the row itself caps v.
+    ours_position_gradient: bool = True
     # Trigger, the same for both perception methods: a perception row only in the periods
     # when some obstacle Gaussian within trigger_radius of the next `horizon` m of the A* path
     # has a normalised position std >= trigger_sigma (1 = prior); 0: a row every period
@@ -319,7 +324,10 @@ def ours_row(value, s: Settings):
     evaluation without information when ``s.skip_empty_rows``."""
     if s.skip_empty_rows and is_empty(value):
         return None
-    return value.row()
+    h_p, grad = value.row()
+    if not s.ours_position_gradient:
+        grad = np.asarray(grad, float) * np.array([0.0, 0.0, 0.0, 1.0])
+    return h_p, grad
 
 
 class _Maps:
