@@ -311,18 +311,10 @@ class Trial:
     empty_rows: int = 0           # periods whose row skip_empty_rows dropped (no information)
 
 
-def is_empty(value) -> bool:
-    """Whether ours' evaluation (a PerceptionValue) carries no information: no masked
-    Gaussian, or I = 0 with an all-zero pose gradient (h_p = -I_c, a row only the slack
-    meets)."""
-    grad = np.asarray(value.grad_pose, float)
-    return value.masked == 0 or (value.info == 0.0 and not np.any(grad))
-
-
 def ours_row(value, s: Settings):
     """The perception row (h_p, grad) ours sends for ``value``, or None: no row for an
     evaluation without information when ``s.skip_empty_rows``."""
-    if s.skip_empty_rows and is_empty(value):
+    if s.skip_empty_rows and value.empty:
         return None
     h_p, grad = value.row()
     if not s.ours_position_gradient:

@@ -125,6 +125,13 @@ class PerceptionValue:
         """(h_p, grad_pose): what the CBF-QP's perception row takes (``CbfQp.step(perception=)``)."""
         return self.h_p, self.grad_pose
 
+    @property
+    def empty(self) -> bool:
+        """No information in this evaluation: no masked Gaussian, or I = 0 with an all-zero
+        pose gradient (nothing of the mask in view). Its row, h_p = -I_c with a zero
+        gradient, only the slack can meet: it never changes u."""
+        return self.masked == 0 or (self.info == 0.0 and not np.any(self.grad_pose))
+
     def as_dict(self) -> dict:
         return {'info': self.info, 'h_p': self.h_p,
                 'grad_pose': [float(g) for g in self.grad_pose], 'masked': self.masked,
