@@ -493,9 +493,7 @@ class FootprintModel:
         dev, dt = self.means.device, self.means.dtype
         T = pose_tensor(cam_to_world, dt, dev)
         R, t = T[:3, :3], T[:3, 3]
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        if ids.size and (ids.min() < 0 or ids.max() >= len(self)):
-            raise ValueError(f'footprint information: ids out of range for {len(self)} Gaussians')
+        ids = self._checked_ids(ids)
         idx = torch.as_tensor(ids, device=dev)
         W, H = camera.width, camera.height
         none = (T, idx, None, None, {'visible': 0, 'rendered': 0})
@@ -641,10 +639,10 @@ class FootprintModel:
 
         With the compiled kernels (CPU) the whole view runs in them, in float64: the
         masked Gaussians' samples, the buffer, the factors and the closed-form entries with
-        their reverse-mode adjoints, contracted with the tangents (no autograd graph; the same value and derivatives as
-        autograd through :meth:`utility`, to float64 rounding,
-        test/test_perception_footprint_kernels.py). Otherwise (torch backend, CUDA) it is
-        :meth:`utility` and autograd."""
+        their reverse-mode adjoints, contracted with the tangents (no autograd graph; the
+        same value and derivatives as autograd through :meth:`utility`, to float64
+        rounding, test/test_perception_footprint_kernels.py). Otherwise (torch backend,
+        CUDA) it is :meth:`utility` and autograd."""
         T0 = np.asarray(cam_to_world.detach().cpu().numpy() if isinstance(
             cam_to_world, torch.Tensor) else cam_to_world, dtype=np.float64)
         if T0.shape != (4, 4) or not np.isfinite(T0).all():
@@ -663,9 +661,7 @@ class FootprintModel:
                     G = g.detach().cpu().numpy()
             return float(val.detach()), G if full else np.einsum('ij,kij->k', G, tg), diag
         p = self.params
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        if ids.size and (ids.min() < 0 or ids.max() >= len(self)):
-            raise ValueError(f'footprint information: ids out of range for {len(self)} Gaussians')
+        ids = self._checked_ids(ids)
         W, H = camera.width, camera.height
         R0, t0 = T0[:3, :3], T0[:3, 3]
         w = np.asarray(weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor)
@@ -722,6 +718,13 @@ class FootprintModel:
         if full:
             d = np.vstack([d.reshape(3, 4), np.zeros((1, 4))])
         return float(val), d, {'visible': int(seen), 'rendered': rendered}
+
+    def _checked_ids(self, ids) -> np.ndarray:
+        """``ids`` as a flat int64 array, every one a Gaussian of this model."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= len(self)):
+            raise ValueError(f'footprint information: ids out of range for {len(self)} Gaussians')
+        return ids
 
     def _packed64(self):
         """The packed rows of every Gaussian (mean, covariance (6), opacity (clamped),

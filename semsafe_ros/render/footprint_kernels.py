@@ -139,9 +139,10 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
 
 def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1):
     """Adds the point samples of the small splats (``level`` 0; the rows ``X[kk]`` of the
-    packed map, opacity in column 9 and colour in 10-12) into ``out`` (bins x read pixels, 6), as
-    ``footprint._point_scatter``: at the 3 x 3 pixel centres around round(u, v), row
-    ``bin * npix + read column`` gains tau (1, z, z^2, colour) (tau = -log(1 - alpha));
+    packed map, opacity in column 9, colour in 10-12, log opacity in 13) into ``out`` (bins x
+    read pixels, 6), as ``footprint._point_scatter``: at the 3 x 3 pixel centres around
+    round(u, v), row ``bin * npix + read column`` gains tau (1, z, z^2, colour)
+    (tau = -log(1 - alpha));
     samples off the image, on pixels not read (``colpad`` -1) or below alpha 1/255 are
     dropped.
 
@@ -192,10 +193,9 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
             z = 1.0 / iz[g]
             zz = z * z
             base = bins[g] * npix
-                # alpha = o exp(e) < 1/255 for e below this (a margin keeps the exact test
-            # decisive; log o is column 13 of the packed rows when they have one)
-            e_min = (_LOG_ALPHA_MIN - X[kk[g], 13] if X.shape[1] > 13
-                     else math.log(ALPHA_MIN / o)) - 1e-9
+            # alpha = o exp(e) < 1/255 for e below this (a margin keeps the exact test
+            # decisive; column 13 of the packed rows is log o)
+            e_min = _LOG_ALPHA_MIN - X[kk[g], 13] - 1e-9
             for dy in range(3):
                 ey = (rv - v[g]) + (dy - 1.0)
                 py = min(max(rv + (dy - 1.0), -1.0), float(H)) + 1.0
@@ -299,8 +299,8 @@ def composite(total, B, npix, bg):
 
 
 # ---- erf and (1 - e^-x) / x, to a few ulp but cheaper than libm's ---------------------------
-# The occlusion factors were bound by libm's erf (20-30 ns a call on the benchmark machine
-# against 5 ns for exp; docs/perception.md, "Cheaper erf").
+# libm's erf and expm1 cost the occlusion factors much of their time: with these the kernel
+# takes 0.76x (scripts/footprint_kernels_ab.py; docs/perception.md, "Cheaper erf").
 
 _ERF_H = 64.0        # table nodes x_j = j / 64 on [0, 6]; erf(x) rounds to 1 for x >= 5.93
 _ERF_END = 6.0
