@@ -169,6 +169,21 @@ class Settings:
     # (|grad I| <= CaapParams.min_gradient, n undefined) CaapValue.row() is None whatever this
     # is, as it always was.
     skip_empty_rows: bool = True
+    # Ours: the perception row yields to the safety row. Each step the QP is first solved
+    # without the perception row; if the safety row is active there (the barrier already
+    # caps the speed below the nominal), the step is sent without the perception row.
+    # Why (docs/simulator.md, scripts/ap_trace_steps.py): with the camera fixed to the body
+    # the yaw-only row holds the heading on what it looks at; near an obstacle that heading
+    # keeps d h_s / d forward < 0, the safety row drives v to 0, and the row, whose yaw
+    # gradient is steep (-7 to -70 per rad at the image edge), keeps omega ~ 0 against pure
+    # pursuit's turn because the slack that turning takes costs more than the tracking error
+    # (room 2: at rest with h_s = 0 from 8 to 17.5 s). Information can only buy speed before
+    # the barrier binds; once it binds the turn the task asks for is what frees the robot.
+    ours_yield_to_safety: bool = False
+    # QpParams.perception_min_h_s for both perception methods (the QP is shared): no
+    # perception row while h_s is below this [m] (the ROS controller node's default is
+    # 0.15); -inf: always a row (the runs before this setting).
+    perception_min_h_s: float = -math.inf
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     seed: int = 0
@@ -423,7 +438,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                           pursuit=PurePursuit(lookahead=s.lookahead, v_des=s.v_des,
                                               goal_tolerance=0.5 * s.goal_tolerance))
     ctrl = CbfQpController(dyn, QpParams(dt=s.dt, lambda_delta=s.lambda_delta,
-                                         gains=RowGains(gamma_p=s.gamma_p)))
+                                         gains=RowGains(gamma_p=s.gamma_p),
+                                         perception_min_h_s=s.perception_min_h_s))
     # The perception camera is the simulator's: same intrinsics, same mount on the base.
     p_mount = PerceptionMount(matrix=mount.T_base_camera())
     cam_offset = float(mount.xyz[0])
@@ -458,7 +474,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
-    failures, goal_t, row, perception_errors = 0, math.inf, None, 0
+    failures, goal_t, row, perception_errors, yielded = 0, math.inf, None, 0, 0
     counts = {'empty': 0}   # ours: periods without a row for want of information
     periods = []            # per perception period: a row or not
     caap_value = None   # CAAP: the last evaluation; its row_at(pose) each step in between
@@ -493,13 +509,15 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
             periods.append(row is not None)
         elif caap_value is not None:   # CAAP between refreshes: n held, h_p at this heading
             row = caap_value.row_at(pose)
-        r = ctrl.step(x, u_ref, bv, perception=row)
+        r, sent = step_with_row(ctrl, x, u_ref, bv, row,
+                                method == 'ours' and s.ours_yield_to_safety)
+        yielded += int(row is not None and sent is None)
         failures += int(not r.ok)
         rec = world.step(r.u)
         near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) < 1.5
         SG.append(float(sigma[near].mean()) if near.any() else math.nan)
         HS.append(bv.bound_low)
-        HP.append(math.nan if row is None else float(row[0]))
+        HP.append(math.nan if sent is None else float(sent[0]))
         D.append(r.delta)
         B.append('perception' in r.active)
         U.append(r.u)
@@ -520,6 +538,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                period_rows=np.array(periods, bool), empty_rows=counts['empty'])
     tr.summary = summarise_trial(tr)
     tr.summary['perception_errors'] = perception_errors
+    # steps whose row was held back because the safety row binds (ours_yield_to_safety)
+    tr.summary['yielded_fraction'] = yielded / max(len(tr.h_s), 1)
     tr.summary['plan_fallbacks'] = nominal.planner.fallbacks   # plans on the plain inflation
     if method == 'ours':
         tr.summary['perception_model'] = model_kw.get('model', 'exact')
@@ -529,6 +549,21 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                  f'time={sm["goal_time"]:.1f} s speed={sm["mean_speed"]:.3f} '
                  f'h_s={sm["mean_h_s"]:.3f} h_p={sm["mean_h_p"]:.3g} wall={tr.wall_s:.0f} s')
     return tr
+
+
+def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool):
+    """(QP result, the perception row it was given or None) for one control step.
+
+    With ``yield_to_safety`` and a row, the step is first solved without it; when the safety
+    row is active in that answer (the barrier caps the input the task asks for) that answer
+    is sent and the row is not: information is sought only where the barrier leaves the
+    nominal free (:attr:`Settings.ours_yield_to_safety`)."""
+    if row is not None and yield_to_safety:
+        r = ctrl.step(x, u_ref, bv, perception=None)
+        if 'safety' in r.active:
+            return r, None
+    r = ctrl.step(x, u_ref, bv, perception=row)
+    return r, (row if row is not None and r.h_p is not None else None)
 
 
 def uncertain_ahead(x, path, gmap, sigma, s: Settings) -> bool:
