@@ -1,0 +1,74 @@
+#!/usr/bin/env python3
+"""Per-run goal times of active-perception runs, side by side, and the headroom the
+safety-only robot leaves.
+
+Reads ``results.json`` of one or more run folders (a later folder's trial replaces an
+earlier one's for the same scene and method, so an ours-only run can be set against another
+run's baselines) and prints per scene: each method's goal time, ours / safety-only and
+ours / CAAP, and safety-only's headroom: its path length / v_des (the time the same path
+takes at the cruise speed, which no method can beat on that path) over its goal time. The
+last line gives the medians: a method on safety-only's path can at best reach the median
+headroom ratio; the issue's target (ours <= 0.7 x safety-only) needs a headroom <= 0.7.
+
+    .venv/bin/python scripts/ap_compare.py runs/experiments/active-perception-norisk-yaw-yield
+"""
+import argparse
+import json
+import math
+import pathlib
+
+import numpy as np
+
+
+def load(folders):
+    by, v_des = {}, None
+    for f in folders:
+        d = json.loads((pathlib.Path(f) / 'results.json').read_text())
+        v_des = d.get('settings', {}).get('v_des', v_des)
+        for r in d['results']:
+            by[(r['kind'], r['seed'], r['method'])] = r
+    return by, (0.5 if v_des is None else float(v_des))
+
+
+def ratio(a, b):
+    return a / b if math.isfinite(a) and math.isfinite(b) else math.nan
+
+
+def rows(by, v_des):
+    """(kind, seed, {method: goal time}, ours/so, ours/caap, headroom) per scene."""
+    scenes = sorted({(k, s) for k, s, _ in by}, key=lambda ks: (ks[0], ks[1]))
+    out = []
+    for k, s in scenes:
+        g = {m: by[(k, s, m)]['goal_time'] for m in ('ours', 'caap', 'safety-only')
+             if (k, s, m) in by}
+        so = by.get((k, s, 'safety-only'))
+        head = (so['path_length'] / v_des / so['goal_time'] if so and so['reached']
+                else math.nan)
+        out.append((k, s, g, ratio(g.get('ours', math.nan), g.get('safety-only', math.nan)),
+                    ratio(g.get('ours', math.nan), g.get('caap', math.nan)), head))
+    return out
+
+
+def median(x):
+    x = [v for v in x if math.isfinite(v)]
+    return (float(np.median(x)), len(x)) if x else (math.nan, 0)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('folders', nargs='+')
+    a = p.parse_args()
+    by, v_des = load(a.folders)
+    fmt = lambda v: '   X' if not math.isfinite(v) else f'{v:5.1f}'   # noqa: E731
+    print('scene        ours  caap  s-o | ours/s-o ours/caap | s-o headroom')
+    rs = rows(by, v_des)
+    for k, s, g, r_so, r_c, head in rs:
+        print(f'{k:8s} {s} {fmt(g.get("ours", math.nan))} {fmt(g.get("caap", math.nan))} '
+              f'{fmt(g.get("safety-only", math.nan))} |    {r_so:5.2f}     {r_c:5.2f} |  {head:5.2f}')
+    (mso, nso), (mc, nc), (mh, nh) = (median([r[i] for r in rs]) for i in (3, 4, 5))
+    print(f'medians: ours/safety-only {mso:.2f} ({nso} runs both reached), ours/CAAP {mc:.2f} '
+          f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {min(r[5] for r in rs if math.isfinite(r[5])):.2f})')
+
+
+if __name__ == '__main__':
+    main()
