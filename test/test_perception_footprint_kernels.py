@@ -2,6 +2,8 @@
 the values of the torch reference: the buffer, the occlusion factors, the blocks, I and its
 pose gradient, float64, on a subset of the real splat and on the synthetic room (with a
 background colour and each noise term alone), plus the backend switch."""
+import math
+
 import numpy as np
 import pytest
 
@@ -21,6 +23,8 @@ RTOL = 1e-9
 
 
 def _models(g, **kw):
+    # every sample kept (the torch reference drops no hidden one): the same values
+    kw.setdefault('hidden_tau', math.inf)
     ts = map_tensors(g, 'cpu', torch.float64)
     return (FootprintModel(ts, FootprintParams(backend='torch', reuse_px=0.0, **kw)),
             FootprintModel(ts, FootprintParams(backend='numba', reuse_px=0.0, **kw)))
@@ -238,6 +242,36 @@ def test_parallel_kernels_equal_the_serial_ones(plant_map):
     assert torch.equal(b1['vol'], b2['vol']) and torch.equal(b1['pix'], b2['pix'])
     assert d1 == d2 and abs(v1 - v2) <= 1e-12 * v1
     _close(G1, G2, 1e-12)
+
+
+def test_hidden_samples_are_dropped_without_changing_I(plant_map):
+    # the whole plant seen from outside: past hidden_tau of optical depth the scatter drops
+    # samples and the factors skip them (a tenth or more of the bin sums change), yet the
+    # factors K, I and its derivatives equal those of every sample kept to float64 rounding
+    c = 0.5 * np.add(*plant_map.bounds())
+    ids = np.flatnonzero(np.linalg.norm(plant_map.means - c, axis=1) < 0.25)
+    ts = map_tensors(plant_map, 'cpu', torch.float64)
+    keep, drop = (FootprintModel(ts, FootprintParams(backend='numba', reuse_px=0.0,
+                                                     hidden_tau=h)) for h in (math.inf, 70.0))
+    w = _weights(len(ids))
+    for pose in random_poses(c, 2, seed=3):
+        T0 = camera_to_world(pose, CameraMount())
+        T = torch.as_tensor(T0)
+        b_keep, b_drop = (m.buffer(T[:3, :3], T[:3, 3], CAM, 0.05, 50.0, depth_range=(0.3, 3.0))
+                          for m in (keep, drop))
+        tau_keep, tau_drop = b_keep['vol'][1].numpy(), b_drop['vol'][1].numpy()
+        assert (tau_drop <= tau_keep).all()
+        assert (tau_drop < tau_keep).sum() > 0.1 * (tau_keep > 0).sum()
+        v0, G0, d0 = keep.utility_grad(T0, ids, w, CAM, SensorNoise())
+        v1, G1, d1 = drop.utility_grad(T0, ids, w, CAM, SensorNoise())
+        assert d0 == d1 and d0['visible'] > 1000 and v0 > 0
+        assert abs(v0 - v1) <= 1e-12 * v0
+        _close(G0, G1, 1e-12)
+        H0, _ = keep.information(T0, ids, CAM, SensorNoise())
+        H1, _ = drop.information(T0, ids, CAM, SensorNoise())
+        _close(H0.numpy(), H1.numpy(), 1e-12)
+    with pytest.raises(ValueError):
+        FootprintParams(hidden_tau=0.0)
 
 
 def test_perception_utility_compiled_gradient_equals_the_torch_autograd_path():

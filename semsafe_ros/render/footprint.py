@@ -92,6 +92,10 @@ class FootprintParams:
     # the reference, 'auto' numba when it imports and the map's tensors are on the CPU;
     # on CUDA tensors both 'auto' and 'numba' run torch (docs/perception.md, "Speed")
     backend: str = 'auto'
+    # optical depth past which a sample is hidden (the compiled kernels skip its terms; their
+    # weight in anything read is below e^(4.6 - hidden_tau), 4e-29 at 70; math.inf keeps
+    # every sample, as the torch reference does; docs/perception.md, "Hidden samples")
+    hidden_tau: float = 70.0
 
     def __post_init__(self):
         if self.backend not in ('auto', 'numba', 'torch'):
@@ -99,7 +103,8 @@ class FootprintParams:
                              f"got {self.backend!r}")
         if not (self.depth_bin > 0 and int(self.max_bins) == self.max_bins and self.max_bins >= 1
                 and int(self.levels) == self.levels and self.levels >= 1
-                and self.edge_px >= 0 and self.blur >= 0 and self.reuse_px >= 0):
+                and self.edge_px >= 0 and self.blur >= 0 and self.reuse_px >= 0
+                and self.hidden_tau > 0):
             raise ValueError(f'invalid FootprintParams {self}')
 
 
@@ -473,7 +478,7 @@ class FootprintModel:
         colpad[1:-1, 1:-1] = compact.reshape(H, W)
         point = np.zeros((B * npix, 6))
         _run('point_scatter', point, u, v, a, b, c, iz, level, X, kk, bins, colpad.reshape(-1),
-             npix, W, H, _THREADS)
+             npix, W, H, _THREADS, float(p.hidden_tau))
         total = self._nb.pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix,
                                        cols, W, H, int(p.levels))
         bg = (np.zeros(3) if background is None
@@ -766,7 +771,8 @@ class FootprintModel:
                         rows.contiguous().numpy(), f64(alpha), f64(d2), f64(a), f64(det),
                         f64(o), f64(col), bool(noise.use_color), bool(noise.use_depth),
                         float(noise.color_sigma), float(noise.depth_sigma0),
-                        float(noise.depth_sigma_quad), float(noise.depth_alpha_min))
+                        float(noise.depth_sigma_quad), float(noise.depth_alpha_min),
+                        float(self.params.hidden_tau))
                 return (torch.from_numpy(Kg).to(zi.dtype), torch.from_numpy(Kd).to(zi.dtype))
             # a noise model with its own depth_sigma: the torch factors on the same buffer
             buf = dict(buf, vol=buf['vol'].to(zi.dtype).contiguous(), pix=buf['pix'].to(zi.dtype))

@@ -137,7 +137,8 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
     return keep, out, lev
 
 
-def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1):
+def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1,
+                  hidden_tau=np.inf):
     """Adds the point samples of the small splats (``level`` 0; the rows ``X[kk]`` of the
     packed map, opacity in column 9, colour in 10-12, log opacity in 13) into ``out`` (bins x
     read pixels, 6), as ``footprint._point_scatter``: at the 3 x 3 pixel centres around
@@ -146,12 +147,24 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
     samples off the image, on pixels not read (``colpad`` -1) or below alpha 1/255 are
     dropped.
 
+    Hidden samples are dropped too: the splats go bin by bin from the front, and a sample
+    whose pixel has more than ``hidden_tau`` of point optical depth in the bins before the
+    one in front of its own adds nothing. A masked Gaussian in front of such a bin reads it
+    through its own T^2 and the transmittance between: a weight of at most
+    e^(4.6 - hidden_tau) (4.6 = -log(1 - ALPHA_MAX), its own optical depth at most; 4e-29 at
+    the default of ``FootprintParams.hidden_tau``), and one in it or in the bin before has
+    lam2 > hidden_tau (skipped by the occlusion factors); docs/perception.md, "Hidden
+    samples". On the plant that is a quarter of the samples. With ``hidden_tau`` inf every
+    sample is added.
+
     Parallel without races: each of ``nch`` threads owns a band of image rows (balanced by
-    the number of small splats centred in it) and adds only the samples that land in it;
-    every output row is then summed in splat order by one thread, as the serial loop does
-    (the same values, bit for bit, for any number of threads)."""
+    the number of small splats centred in it; its read pixels are a run of columns) and adds
+    only the samples that land in it; every output row is summed in splat order by one
+    thread, as the serial loop does (the same values, bit for bit, for any number of
+    threads)."""
     Wp = W + 2
     n = u.shape[0]
+    nb = out.shape[0] // max(npix, 1)
     # band boundaries in padded rows (0 .. H + 1; rows 0 and H + 1 are off the image)
     lim = np.empty(nch + 1, dtype=np.int64)
     lim[0] = 0
@@ -173,55 +186,103 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
         while q < nch:
             lim[q] = H + 2
             q += 1
+    # the small splats in bin order, each bin in splat order (a stable counting sort)
+    start = np.zeros(nb + 1, dtype=np.int64)
+    for g in range(n):
+        if level[g] == 0:
+            start[bins[g] + 1] += 1
+    for j in range(nb):
+        start[j + 1] += start[j]
+    m = start[nb]
+    order = np.empty(m, dtype=np.int64)
+    fill = start[:nb].copy()
+    for g in range(n):
+        if level[g] == 0:
+            order[fill[bins[g]]] = g
+            fill[bins[g]] += 1
+    # what the samples need of each, in that order (read in sequence, not gathered per band)
+    S = np.empty((m, 11))
+    for j in prange(m):
+        g = order[j]
+        det = max(a[g] * c[g] - b[g] * b[g], 1e-12)
+        k = -0.5 / det
+        S[j, 0] = u[g]
+        S[j, 1] = v[g]
+        S[j, 2] = c[g] * k
+        S[j, 3] = -2.0 * b[g] * k
+        S[j, 4] = a[g] * k
+        S[j, 5] = X[kk[g], 9]
+        S[j, 6] = 1.0 / iz[g]
+        # alpha = o exp(e) < 1/255 for e below this (a margin keeps the exact test decisive;
+        # column 13 of the packed rows is log o)
+        S[j, 7] = _LOG_ALPHA_MIN - X[kk[g], 13] - 1e-9
+        S[j, 8] = X[kk[g], 10]
+        S[j, 9] = X[kk[g], 11]
+        S[j, 10] = X[kk[g], 12]
+    # per read column: point optical depth through the last finished bin, and through the one
+    # before it (what the test reads)
+    depth = np.zeros(npix)
+    front = np.zeros(npix)
     for ch in prange(nch):
         lo = lim[ch]
         hi = lim[ch + 1]
-        for g in range(n):
-            if level[g] != 0:
-                continue
-            rv = np.rint(v[g])
-            if min(max(rv + 1.0, -1.0), float(H)) + 1.0 < lo \
-                    or min(max(rv - 1.0, -1.0), float(H)) + 1.0 >= hi:
-                continue
-            ru = np.rint(u[g])
-            det = max(a[g] * c[g] - b[g] * b[g], 1e-12)
-            k = -0.5 / det
-            ka = c[g] * k
-            kb = -2.0 * b[g] * k
-            kc = a[g] * k
-            o = X[kk[g], 9]
-            z = 1.0 / iz[g]
-            zz = z * z
-            base = bins[g] * npix
-            # alpha = o exp(e) < 1/255 for e below this (a margin keeps the exact test
-            # decisive; column 13 of the packed rows is log o)
-            e_min = _LOG_ALPHA_MIN - X[kk[g], 13] - 1e-9
-            for dy in range(3):
-                ey = (rv - v[g]) + (dy - 1.0)
-                py = min(max(rv + (dy - 1.0), -1.0), float(H)) + 1.0
-                if py < lo or py >= hi:   # another thread's band
+        # the band's read columns: read pixels are numbered in row-major order
+        c_lo = npix
+        c_hi = 0
+        for py in range(max(lo, 1), min(hi, H + 1)):
+            for px in range(1, W + 1):
+                cc = colpad[py * Wp + px]
+                if cc >= 0:
+                    c_lo = min(c_lo, cc)
+                    c_hi = max(c_hi, cc + 1)
+        for bb in range(nb):
+            base = bb * npix
+            for j in range(start[bb], start[bb + 1]):
+                vg = S[j, 1]
+                rv = np.rint(vg)
+                if min(max(rv + 1.0, -1.0), float(H)) + 1.0 < lo \
+                        or min(max(rv - 1.0, -1.0), float(H)) + 1.0 >= hi:
                     continue
-                rowoff = int(py * Wp)
-                for dx in range(3):
-                    px = min(max(ru + (dx - 1.0), -1.0), float(W)) + 1.0
-                    col = colpad[rowoff + int(px)]
-                    if col < 0:   # off the image or not read: most samples, no exp needed
+                ug = S[j, 0]
+                ru = np.rint(ug)
+                ka = S[j, 2]
+                kb = S[j, 3]
+                kc = S[j, 4]
+                o = S[j, 5]
+                z = S[j, 6]
+                zz = z * z
+                e_min = S[j, 7]
+                for dy in range(3):
+                    ey = (rv - vg) + (dy - 1.0)
+                    py = min(max(rv + (dy - 1.0), -1.0), float(H)) + 1.0
+                    if py < lo or py >= hi:   # another thread's band
                         continue
-                    ex = (ru - u[g]) + (dx - 1.0)
-                    e = (kc * ey * ey + ka * ex * ex) + (kb * ey) * ex
-                    if e < e_min:
-                        continue
-                    al = math.exp(e) * o
-                    if al < ALPHA_MIN:
-                        continue
-                    tau = -math.log1p(-min(al, ALPHA_MAX))
-                    r = col + base
-                    out[r, 0] += tau
-                    out[r, 1] += z * tau
-                    out[r, 2] += zz * tau
-                    out[r, 3] += X[kk[g], 10] * tau
-                    out[r, 4] += X[kk[g], 11] * tau
-                    out[r, 5] += X[kk[g], 12] * tau
+                    rowoff = int(py * Wp)
+                    for dx in range(3):
+                        px = min(max(ru + (dx - 1.0), -1.0), float(W)) + 1.0
+                        col = colpad[rowoff + int(px)]
+                        if col < 0:   # off the image or not read: most samples, no exp needed
+                            continue
+                        if front[col] > hidden_tau:
+                            continue
+                        ex = (ru - ug) + (dx - 1.0)
+                        e = (kc * ey * ey + ka * ex * ex) + (kb * ey) * ex
+                        if e < e_min:
+                            continue
+                        al = math.exp(e) * o
+                        if al < ALPHA_MIN:
+                            continue
+                        tau = -math.log1p(-min(al, ALPHA_MAX))
+                        r = col + base
+                        out[r, 0] += tau
+                        out[r, 1] += z * tau
+                        out[r, 2] += zz * tau
+                        out[r, 3] += S[j, 8] * tau
+                        out[r, 4] += S[j, 9] * tau
+                        out[r, 5] += S[j, 10] * tau
+            for cc in range(c_lo, c_hi):   # the bin is done: move the depths on by one bin
+                front[cc] = depth[cc]
+                depth[cc] += out[base + cc, 0]
 
 
 def composite(total, B, npix, bg):
@@ -368,10 +429,13 @@ def one_minus_exp_over(x):
 
 def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, alpha, d2, a,
                       det, o, col, use_color, use_depth, color_sigma, sigma0, sigma_quad,
-                      depth_alpha_min):
+                      depth_alpha_min, hidden_tau=np.inf):
     """(K_grad, K_dir) of each masked Gaussian from the composited buffer, as
     ``FootprintModel._occlusion_factors`` (samples with alpha 0 carry no weight and are
-    skipped). Parallel over the Gaussians."""
+    skipped). A sample behind more than ``hidden_tau`` of T^2's optical depth (lam2) keeps its
+    weight but adds nothing: its T^2 <= e^-lam2 (e^-70 = 4e-31 at the default of
+    ``FootprintParams.hidden_tau``); on the plant a third of the samples, and the costly part
+    of each (erf, exp, log1p). Parallel over the Gaussians."""
     n = zi.shape[0]
     K_grad = np.zeros(n)
     K_dir = np.zeros(n)
@@ -420,6 +484,12 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
             cx = max(compact[rows[k, i]], 0)
             r = cx + boff
             lam2 = vol[r, 0]
+            wd = al * al
+            wg = wd * d2[k, i]
+            sw_d += wd
+            sw_g += wg
+            if lam2 > hidden_tau:
+                continue
             tb = vol[r, 1]
             tb2 = vol[r, 2]
             tz = vol[r, 3]
@@ -471,11 +541,7 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
                 gD = (zg - U_b - px[cx, 0] * (1.0 - A_b)) * px[cx, 1]
                 contrast = contrast + gD * gD * px[cx, 2]
                 direct = px[cx, 3]
-            wd = al * al
-            wg = wd * d2[k, i]
-            sw_d += wd
             sx_d += wd * (T2 * direct)
-            sw_g += wg
             sx_g += wg * (T2 * contrast)
         K_grad[i] = sx_g / max(sw_g, 1e-30)
         K_dir[i] = sx_d / max(sw_d, 1e-30)
