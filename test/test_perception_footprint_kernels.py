@@ -252,7 +252,8 @@ def test_hidden_samples_are_dropped_without_changing_I(plant_map):
     ids = np.flatnonzero(np.linalg.norm(plant_map.means - c, axis=1) < 0.25)
     ts = map_tensors(plant_map, 'cpu', torch.float64)
     keep, drop = (FootprintModel(ts, FootprintParams(backend='numba', reuse_px=0.0,
-                                                     hidden_tau=h)) for h in (math.inf, 70.0))
+                                                     hidden_tau=h))
+                  for h in (math.inf, FootprintParams().hidden_tau))
     w = _weights(len(ids))
     for pose in random_poses(c, 2, seed=3):
         T0 = camera_to_world(pose, CameraMount())

@@ -93,9 +93,9 @@ class FootprintParams:
     # on CUDA tensors both 'auto' and 'numba' run torch (docs/perception.md, "Speed")
     backend: str = 'auto'
     # optical depth past which a sample is hidden (the compiled kernels skip its terms; their
-    # weight in anything read is below e^(4.6 - hidden_tau), 4e-29 at 70; math.inf keeps
+    # weight in anything read is below e^(4.6 - hidden_tau), 3e-18 at 45; math.inf keeps
     # every sample, as the torch reference does; docs/perception.md, "Hidden samples")
-    hidden_tau: float = 70.0
+    hidden_tau: float = 45.0
 
     def __post_init__(self):
         if self.backend not in ('auto', 'numba', 'torch'):

@@ -151,10 +151,10 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
     whose pixel has more than ``hidden_tau`` of point optical depth in the bins before the
     one in front of its own adds nothing. A masked Gaussian in front of such a bin reads it
     through its own T^2 and the transmittance between: a weight of at most
-    e^(4.6 - hidden_tau) (4.6 = -log(1 - ALPHA_MAX), its own optical depth at most; 4e-29 at
+    e^(4.6 - hidden_tau) (4.6 = -log(1 - ALPHA_MAX), its own optical depth at most; 3e-18 at
     the default of ``FootprintParams.hidden_tau``), and one in it or in the bin before has
     lam2 > hidden_tau (skipped by the occlusion factors); docs/perception.md, "Hidden
-    samples". On the plant that is a quarter of the samples. With ``hidden_tau`` inf every
+    samples". On the plant 41 % of the samples in view. With ``hidden_tau`` inf every
     sample is added.
 
     Parallel without races: each of ``nch`` threads owns a band of image rows (balanced by
@@ -433,8 +433,8 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
     """(K_grad, K_dir) of each masked Gaussian from the composited buffer, as
     ``FootprintModel._occlusion_factors`` (samples with alpha 0 carry no weight and are
     skipped). A sample behind more than ``hidden_tau`` of T^2's optical depth (lam2) keeps its
-    weight but adds nothing: its T^2 <= e^-lam2 (e^-70 = 4e-31 at the default of
-    ``FootprintParams.hidden_tau``); on the plant a third of the samples, and the costly part
+    weight but adds nothing: its T^2 <= e^-lam2 (e^-45 = 3e-20 at the default of
+    ``FootprintParams.hidden_tau``); on the plant 45 % of the samples, and the costly part
     of each (erf, exp, log1p). Parallel over the Gaussians."""
     n = zi.shape[0]
     K_grad = np.zeros(n)
