@@ -13,6 +13,7 @@ Prints, per kernel, the median ms of each version and the median of the paired r
 (new / old). docs/perception.md, "Cheaper erf", quotes it.
 """
 import argparse
+import dataclasses
 import importlib.util
 import sys
 import time
@@ -28,6 +29,9 @@ def main():
     ap.add_argument('--masked', type=int, default=20000, help='masked-set size (default 20000)')
     ap.add_argument('--resolution', default='80x60')
     ap.add_argument('--rounds', type=int, default=21)
+    ap.add_argument('--hidden-tau', type=float, default=None,
+                    help='FootprintParams.hidden_tau of the recorded evaluation (default: its '
+                         'default; inf keeps every sample)')
     args = ap.parse_args()
 
     import torch
@@ -51,6 +55,8 @@ def main():
         mask=MaskParams(r_min=r, beta_1=0.0, spacing=min(0.5 * r, 0.15)), resolution=(w, h),
         model='footprint', gradient='autograd'))
     fm = util.footprint_model()
+    if args.hidden_tau is not None:
+        fm.params = dataclasses.replace(fm.params, hidden_tau=args.hidden_tau)
     recorded = {}
     run = footprint._run
 
@@ -69,9 +75,11 @@ def main():
     for kernel, a in recorded.items():
         a = [args.threads if x is footprint._THREADS else x for x in a]
         f_old, f_new = getattr(old, kernel + suffix), getattr(new, kernel + suffix)
+        # an older kernel without the newer trailing arguments (hidden_tau) gets the rest
+        n_old = f_old.py_func.__code__.co_argcount
 
         def timed(f):
-            b = list(a)
+            b = list(a) if f is f_new else list(a)[:n_old]
             if kernel == 'point_scatter':   # it adds into its first argument
                 b[0] = np.zeros_like(a[0])
             t0 = time.perf_counter()
