@@ -78,8 +78,17 @@ def main():
         # an older kernel without the newer trailing arguments (hidden_tau) gets the rest
         n_old = f_old.py_func.__code__.co_argcount
 
+        # the occlusion factors before 2026-12-21 read the samples as (9, n), now (n, 9)
+        transpose = (kernel == 'occlusion_factors'
+                     and '(n, 9)' not in (f_old.py_func.__doc__ or ''))
+
+        a_old = list(a)[:n_old]
+        if transpose:   # rows, alpha, d2, laid out for the old kernel before timing
+            for j in (9, 10, 11):
+                a_old[j] = np.ascontiguousarray(a_old[j].T)
+
         def timed(f):
-            b = list(a) if f is f_new else list(a)[:n_old]
+            b = list(a) if f is f_new else list(a_old)
             if kernel == 'point_scatter':   # it adds into its first argument
                 b[0] = np.zeros_like(a[0])
             t0 = time.perf_counter()

@@ -700,7 +700,8 @@ class FootprintModel:
             tt = torch.from_numpy
             buf = self.buffer(tt(R0), tt(t0), camera, near, far, background,
                               depth_range=(float(z.min()), float(z.max())), needed=tt(needed))
-            Kf = self._occlusion_factors(buf, tt(z), tt(level), (tt(rows), tt(alpha), tt(q)),
+            Kf = self._occlusion_factors(buf, tt(z), tt(level),
+                                         (tt(rows).T, tt(alpha).T, tt(q).T),
                                          tt(a), tt(det), tt(P[front, 9]),
                                          tt(np.ascontiguousarray(P[front, 10:13])), noise)
             Kg, Kd = np.zeros(len(ids)), np.zeros(len(ids))
@@ -763,7 +764,9 @@ class FootprintModel:
 
                     def f64(x):
                         return x.detach().double().contiguous().numpy()
-                    rows, alpha, d2 = samples
+                    # the kernel reads (n, 9): the transposes (a view where the samples
+                    # came from masked_prep's (n, 9), a copy from the torch (9, n))
+                    rows, alpha, d2 = (x.T for x in samples)
                     Kg, Kd = _run(
                         'occlusion_factors', vol, pix, compact, float(buf['lz0']),
                         float(buf['scale']),

@@ -431,11 +431,12 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
                       det, o, col, use_color, use_depth, color_sigma, sigma0, sigma_quad,
                       depth_alpha_min, hidden_tau=np.inf):
     """(K_grad, K_dir) of each masked Gaussian from the composited buffer, as
-    ``FootprintModel._occlusion_factors`` (samples with alpha 0 carry no weight and are
-    skipped). A sample behind more than ``hidden_tau`` of T^2's optical depth (lam2) keeps its
-    weight but adds nothing: its T^2 <= e^-lam2 (e^-45 = 3e-20 at the default of
-    ``FootprintParams.hidden_tau``); on the plant 45 % of the samples, and the costly part
-    of each (erf, exp, log1p). Parallel over the Gaussians."""
+    ``FootprintModel._occlusion_factors``, its samples ``rows``, ``alpha``, ``d2`` one row per
+    Gaussian (n, 9) (samples with alpha 0 carry no weight and are skipped). A sample behind
+    more than ``hidden_tau`` of T^2's optical depth (lam2) keeps its weight but adds nothing:
+    its T^2 <= e^-lam2 (e^-45 = 3e-20 at the default of ``FootprintParams.hidden_tau``); on
+    the plant 47 % of the samples, and the costly part of each (erf, exp, log1p). Parallel
+    over the Gaussians."""
     n = zi.shape[0]
     K_grad = np.zeros(n)
     K_dir = np.zeros(n)
@@ -478,14 +479,14 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
         sw_d = 0.0
         sx_d = 0.0
         for k in range(9):
-            al = alpha[k, i]
+            al = alpha[i, k]
             if not al > 0.0:
                 continue
-            cx = max(compact[rows[k, i]], 0)
+            cx = max(compact[rows[i, k]], 0)
             r = cx + boff
             lam2 = vol[r, 0]
             wd = al * al
-            wg = wd * d2[k, i]
+            wg = wd * d2[i, k]
             sw_d += wd
             sw_g += wg
             if lam2 > hidden_tau:
@@ -596,8 +597,10 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
     """The no-gradient part of ``FootprintModel._terms`` for the masked Gaussians, one row of
     ``P`` (mean, covariance (6), opacity, colour) each: which are in front (near < z < far,
     opacity >= 1/255), and for those, in order, their depth, 2D covariance (a, det), pyramid
-    level and 3 x 3 samples as ``_samples(..., _sample_step(...), with_q=True)`` (flat pixel
-    (9, n), alpha (9, n), Mahalanobis q (9, n)); and the (H * W,) pixels the samples read.
+    level and 3 x 3 samples as ``_samples(..., _sample_step(...), with_q=True)``, one row per
+    Gaussian (flat pixel (n, 9), alpha (n, 9), Mahalanobis q (n, 9): the transposes of the
+    torch code's (9, n), so that the occlusion factors read each Gaussian's samples in one
+    run); and the (H * W,) pixels the samples read.
     Returns (front positions, z, a, det, level, rows, alpha, q, needed, z_min of those with a
     sample in the image (inf if none))."""
     M = P.shape[0]
@@ -621,9 +624,9 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
     aa = np.empty(n)
     dd = np.empty(n)
     lev = np.empty(n, dtype=np.int64)
-    rows = np.empty((9, n), dtype=np.int64)
-    alpha = np.empty((9, n))
-    q = np.empty((9, n))
+    rows = np.empty((n, 9), dtype=np.int64)
+    alpha = np.empty((n, 9))
+    q = np.empty((n, 9))
     had = np.zeros(n, dtype=np.bool_)
     for j in prange(n):
         i = front[j]
@@ -658,21 +661,21 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
                 qq = ((qc * ey * ey) + (qa * ex * ex)) - (2.0 * qb * ey) * ex
                 al = math.exp(-0.5 * qq) * o
                 k = 3 * dy + dx
-                q[k, j] = qq
-                rows[k, j] = int(pyc) * W + int(min(max(px, 0.0), W - 1.0))
+                q[j, k] = qq
+                rows[j, k] = int(pyc) * W + int(min(max(px, 0.0), W - 1.0))
                 if iny and px >= 0 and px <= W - 1 and al >= ALPHA_MIN:
-                    alpha[k, j] = al
+                    alpha[j, k] = al
                     had[j] = True
                 else:
-                    alpha[k, j] = 0.0
+                    alpha[j, k] = 0.0
     needed = np.zeros(H * W, dtype=np.bool_)
     zmin = np.inf
     for j in range(n):
         if had[j]:
             zmin = min(zmin, z[j])
             for k in range(9):
-                if alpha[k, j] > 0.0:
-                    needed[rows[k, j]] = True
+                if alpha[j, k] > 0.0:
+                    needed[rows[j, k]] = True
     return front, z, aa, dd, lev, rows, alpha, q, needed, zmin
 
 
