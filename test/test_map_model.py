@@ -7,7 +7,7 @@ import pytest
 
 from semsafe_ros.map import GaussianMap, PlyError, PositionUncertainty, read_ply, write_ply
 from semsafe_ros.map.cloud import CloudField, decode_cloud, encode_cloud
-from semsafe_ros.map.gaussians import quat_to_rotmat, rotmat_to_quat
+from semsafe_ros.map.gaussians import quat_to_rotmat, regularised_inverse, rotmat_to_quat
 
 
 def random_map(n, seed=0, full=False):
@@ -162,6 +162,30 @@ def test_position_covariance_prior_and_information():
     m.invalidate()
     small = m.position_covariance(model)
     assert np.all(np.trace(small, axis1=1, axis2=2) < np.trace(big, axis1=1, axis2=2))
+
+
+def test_regularised_inverse_equals_lapack_and_rejects_indefinite():
+    # random PSD information over eight decades (one view to many, and rank-deficient ones:
+    # a single depth ray informs one direction), the mapper's reg; against numpy's inverse
+    rng = np.random.default_rng(0)
+    n = 4000
+    J = rng.normal(size=(n, 3, 3)) * 10.0 ** rng.uniform(-1, 3, (n, 1, 1))
+    J[: n // 4, 1:] = 0.0                                   # rank 1
+    H = np.einsum('nki,nkj->nij', J, J)
+    for reg in (16.0, 1e4):
+        ref = np.linalg.inv(H + reg * np.eye(3))
+        got = regularised_inverse(H, reg)
+        np.testing.assert_allclose(got, np.swapaxes(got, 1, 2), rtol=0, atol=0)
+        err = np.abs(got - ref).max(axis=(1, 2)) / np.abs(ref).max(axis=(1, 2))
+        cond = np.linalg.cond(H + reg * np.eye(3))
+        assert (err <= 1e-14 * cond + 1e-15).all()
+    bad = np.zeros((2, 3, 3))
+    bad[1] = -np.eye(3)
+    with pytest.raises(ValueError, match='positive definite'):
+        regularised_inverse(bad, 0.5)
+    bad[1] = np.nan
+    with pytest.raises(ValueError, match='positive definite'):
+        regularised_inverse(bad, 0.5)
 
 
 def test_concatenate_fills_absent_optional_fields():

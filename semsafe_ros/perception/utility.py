@@ -60,6 +60,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..map import PositionUncertainty
+from ..map.gaussians import regularised_inverse
 from .mask import MaskParams, TrajectoryMask, as_path, straight_path
 from .pose import CameraMount, as_pose, camera_to_world, camera_to_world_torch
 
@@ -335,8 +336,7 @@ class PerceptionUtility:
         if self.gmap.info is None:   # P = reg I
             w = np.broadcast_to(np.array([1.0, 0, 0, 1.0, 0, 1.0]) / self.params.reg, (M, 6))
         else:
-            w = np.linalg.inv(prior_information(self.gmap.info, ids, self.params.reg))
-            w = w[:, (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)]
+            w = regularised_inverse(self.gmap.info[ids], self.params.reg, unique=True)
         w_np = np.ascontiguousarray(w, dtype=np.float64)
         w = torch.as_tensor(w_np, dtype=self.dtype, device=self.device)
         diag = {}

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from semsafe_ros.map.gaussians import GaussianMap, PositionUncertainty, sigmoid
+from semsafe_ros.map.gaussians import (GaussianMap, PositionUncertainty,
+                                       regularised_inverse, sigmoid)
 
 from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
@@ -126,7 +127,7 @@ def gaussian_rows(gmap: GaussianMap, rows: np.ndarray, params: BarrierParams):
         if unc.prior_var:
             s6[:, :3] += unc.prior_var
     else:
-        pos = unc.noise_var * np.linalg.inv(gmap.info[rows] + unc.reg * np.eye(3))
+        pos = unc.noise_var * regularised_inverse(gmap.info[rows], unc.reg)
         s6 += sym6(pos)
         tr_pos = np.trace(pos, axis1=1, axis2=2)
     kappa = np.ones(len(rows)) if gmap.kappa is None else gmap.kappa[rows]
