@@ -62,6 +62,10 @@ def add_parser(sub):
     p.add_argument('--profile', action='store_true',
                    help='footprint rows: also where the CPU time of the cold runs goes (cProfile '
                         'with a process-time clock: ms per evaluation of the main functions)')
+    p.add_argument('--with-info', action='store_true',
+                   help='give every Gaussian accumulated information, as a map built online '
+                        'carries (rank one, 1e4 1/m^2 along the ray from the bench camera), so '
+                        'that each evaluation also inverts the masked prior H_i + reg I')
     p.add_argument('--threads', type=int, default=None, help='torch threads (default torch\'s)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
@@ -85,6 +89,12 @@ def _scenes(args):
             out.append((f'room{args.room_size // 1000}k', g, np.array([0.5, 2.0, 1.2, 0.0])))
         else:
             raise ValueError(f'unknown scene {name!r} (plant, room)')
+    if getattr(args, 'with_info', False):
+        for _, g, pose in out:
+            d = g.means - pose[:3]
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            g.info = 1e4 * d[:, :, None] * d[:, None, :]
+            g.invalidate()
     return out
 
 
@@ -219,7 +229,7 @@ def run(args):
             for res in args.resolutions.split(','):
                 w, h = parse_size(res, '--resolutions')
                 row = {'scene': name, 'gaussians': len(gmap), 'target_masked': target,
-                       'r_min': r, 'resolution': f'{w}x{h}'}
+                       'r_min': r, 'resolution': f'{w}x{h}', 'with_info': bool(args.with_info)}
                 if args.agreement:
                     from semsafe_ros.perception.agreement import compare_models, random_poses
                     util = PerceptionUtility(gmap, params=PerceptionParams(mask=mask))
