@@ -451,29 +451,31 @@ class FootprintModel:
         if self._rp64 is None:
             self._rp64 = np.ascontiguousarray(self._packed64()[self.renderable.cpu().numpy()])
         X = self._rp64
-        kk, proj, level = _run(
+
+        def binning(lo, hi):   # (lz0, 1 / width, B) of the log-depth bins over [lo, hi]
+            width = p.depth_bin
+            while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins - 2:
+                width *= 2.0
+            return ((math.floor(lo / width) - 1) * width, 1.0 / width,
+                    int(math.floor(hi / width) - math.floor(lo / width) + 3))
+        # with the depth range known the projection bins the splats too (in parallel)
+        lz0, scale, B = (binning(*(math.log(max(d, near)) for d in depth_range))
+                         if depth_range is not None else (0.0, 0.0, 0))
+        kk, proj, level, bins = _run(
             'project_keep', X, R64, t64, _rot6_pair(R64, R64), float(cam.fx),
             float(cam.fy), float(cam.cx), float(cam.cy), W, H, float(near), float(far),
-            float(p.blur), near_px, float(p.point_sigma), int(p.levels))
+            float(p.blur), near_px, float(p.point_sigma), int(p.levels), lz0, scale, B)
         u, v, a, b, c, iz = proj
         rendered = int(u.size)
         cols = np.flatnonzero(need)                          # the read pixels, in order
         npix = int(cols.size)
         compact = np.full(H * W, -1, dtype=np.int64)
         compact[cols] = np.arange(npix)
-        lz = np.log(1.0 / iz)
-        width = p.depth_bin
-        if depth_range is not None:
-            lo, hi = (math.log(max(d, near)) for d in depth_range)
-        else:
-            lo = float(lz.min()) if lz.size else math.log(near)
-            hi = float(lz.max()) if lz.size else math.log(far)
-        while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins - 2:
-            width *= 2.0
-        lz0 = (math.floor(lo / width) - 1) * width
-        B = int(math.floor(hi / width) - math.floor(lo / width) + 3)
-        scale = 1.0 / width
-        bins = np.clip(np.floor((lz - lz0) * scale), 0, B - 1).astype(np.int64)
+        if depth_range is None:   # the bins span the rendered splats' depths
+            lz = np.log(1.0 / iz)
+            lz0, scale, B = binning(float(lz.min()) if lz.size else math.log(near),
+                                    float(lz.max()) if lz.size else math.log(far))
+            bins = np.clip(np.floor((lz - lz0) * scale), 0, B - 1).astype(np.int64)
         colpad = np.full((H + 2, W + 2), -1, dtype=np.int64)
         colpad[1:-1, 1:-1] = compact.reshape(H, W)
         point = np.zeros((B * npix, 6))

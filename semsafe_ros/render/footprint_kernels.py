@@ -80,16 +80,18 @@ def _project2d(x, y, iz, cov, fx, fy, cx, cy, blur):
 
 
 def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, point_sigma,
-                 levels):
+                 levels, lz0=0.0, scale=0.0, nbins=0):
     """The splats the buffer scatters, as ``FootprintModel.buffer`` up to its bins: the rows
     of ``X`` (packed mean, covariance, ...) in front (near < z < far) whose 3-sigma box meets
     the image and, for a small one (level 0), whose centre's 3 x 3 meets a read pixel
     (``near_px``, (H * W,) bool; all True for every pixel). Returns their row indices and
-    u, v, a, b, c, 1/z (float64) and pyramid level (as ``_project`` and ``_level``).
-    Parallel over the rows (the selection, then a serial compaction in row order)."""
+    u, v, a, b, c, 1/z (float64), pyramid level (as ``_project`` and ``_level``) and, given
+    ``nbins`` > 0, the depth bin of each, clip(floor((log z - lz0) scale), 0, nbins - 1) (else
+    zeros). Parallel over the rows (the selection, then a serial compaction in row order)."""
     N = X.shape[0]
     full = np.empty((6, N))
     levf = np.empty(N, dtype=np.int64)
+    binf = np.zeros(N, dtype=np.int64)
     ok = np.zeros(N, dtype=np.bool_)
     for i in prange(N):
         x, y, zc = _to_camera(X, i, R, t)
@@ -120,12 +122,16 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
         full[4, i] = c
         full[5, i] = iz
         levf[i] = L
+        if nbins > 0:
+            binf[i] = int(min(max(math.floor((math.log(1.0 / iz) - lz0) * scale), 0.0),
+                              nbins - 1.0))
     m = 0
     for i in range(N):
         m += ok[i]
     keep = np.empty(m, dtype=np.int64)
     out = np.empty((6, m))
     lev = np.empty(m, dtype=np.int64)
+    bins = np.empty(m, dtype=np.int64)
     m = 0
     for i in range(N):
         if ok[i]:
@@ -133,8 +139,9 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
             for j in range(6):
                 out[j, m] = full[j, i]
             lev[m] = levf[i]
+            bins[m] = binf[i]
             m += 1
-    return keep, out, lev
+    return keep, out, lev, bins
 
 
 def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1,
