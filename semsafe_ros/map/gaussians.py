@@ -95,8 +95,8 @@ def regularised_inverse(H: np.ndarray, reg: float, unique: bool = False) -> np.n
     triangles are read), reg > 0, vectorised; with ``unique`` its (N, 6) unique entries
     (00, 01, 02, 11, 12, 22). By the Cholesky factor L and L^-1: backward stable, as LAPACK's
     inverse (the adjugate loses ~cond x eps more where a large H_i has a weak direction),
-    and 4-5x faster than numpy's batched inverse, which calls LAPACK once per 3 x 3
-    (10 ms for a 20k-Gaussian mask). Raises ValueError where H_i + reg I is not positive
+    and several times faster than numpy's batched inverse, which calls LAPACK once per 3 x 3
+    (scripts/bench_prior_inverse.py). Raises ValueError where H_i + reg I is not positive
     definite (NaN included)."""
     H = np.asarray(H, dtype=np.float64).reshape(-1, 9)
     with np.errstate(invalid='ignore', divide='ignore'):
