@@ -403,9 +403,11 @@ def erf(x):
     if ax < _ERF_END:
         j = int(ax * _ERF_H + 0.5)
         d = ax - j / _ERF_H
-        r = _ERF_TABLE[j, 7]
-        for k in range(6, -1, -1):
-            r = r * d + _ERF_TABLE[j, k]
+        T = _ERF_TABLE
+        d2 = d * d
+        # Estrin's scheme: a shorter dependency chain than Horner's (K 0.95x)
+        r = (((T[j, 0] + T[j, 1] * d) + (T[j, 2] + T[j, 3] * d) * d2)
+             + ((T[j, 4] + T[j, 5] * d) + (T[j, 6] + T[j, 7] * d) * d2) * (d2 * d2))
     elif ax >= _ERF_END:
         r = 1.0
     else:   # NaN
