@@ -82,7 +82,11 @@ def main():
         transpose = (kernel == 'occlusion_factors'
                      and '(n, 9)' not in (f_old.py_func.__doc__ or ''))
 
-        a_old = list(a)[:n_old]
+        a_old = list(a)
+        if (f_new.py_func.__code__.co_varnames[:2] == ('X', 'ids')
+                and f_old.py_func.__code__.co_varnames[0] == 'P'):   # before: the rows X[ids]
+            a_old = [np.ascontiguousarray(a[0][a[1]])] + a_old[2:]
+        a_old = a_old[:n_old]
         if transpose:   # rows, alpha, d2, laid out for the old kernel before timing
             for j in (9, 10, 11):
                 a_old[j] = np.ascontiguousarray(a_old[j].T)

@@ -451,31 +451,29 @@ class FootprintModel:
         if self._rp64 is None:
             self._rp64 = np.ascontiguousarray(self._packed64()[self.renderable.cpu().numpy()])
         X = self._rp64
-
-        def binning(lo, hi):   # (lz0, 1 / width, B) of the log-depth bins over [lo, hi]
-            width = p.depth_bin
-            while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins - 2:
-                width *= 2.0
-            return ((math.floor(lo / width) - 1) * width, 1.0 / width,
-                    int(math.floor(hi / width) - math.floor(lo / width) + 3))
-        # with the depth range known the projection bins the splats too (in parallel)
-        lz0, scale, B = (binning(*(math.log(max(d, near)) for d in depth_range))
-                         if depth_range is not None else (0.0, 0.0, 0))
-        kk, proj, level, bins = _run(
+        kk, proj, level = _run(
             'project_keep', X, R64, t64, _rot6_pair(R64, R64), float(cam.fx),
             float(cam.fy), float(cam.cx), float(cam.cy), W, H, float(near), float(far),
-            float(p.blur), near_px, float(p.point_sigma), int(p.levels), lz0, scale, B)
+            float(p.blur), near_px, float(p.point_sigma), int(p.levels))
         u, v, a, b, c, iz = proj
         rendered = int(u.size)
         cols = np.flatnonzero(need)                          # the read pixels, in order
         npix = int(cols.size)
         compact = np.full(H * W, -1, dtype=np.int64)
         compact[cols] = np.arange(npix)
-        if depth_range is None:   # the bins span the rendered splats' depths
-            lz = np.log(1.0 / iz)
-            lz0, scale, B = binning(float(lz.min()) if lz.size else math.log(near),
-                                    float(lz.max()) if lz.size else math.log(far))
-            bins = np.clip(np.floor((lz - lz0) * scale), 0, B - 1).astype(np.int64)
+        lz = np.log(1.0 / iz)
+        width = p.depth_bin
+        if depth_range is not None:
+            lo, hi = (math.log(max(d, near)) for d in depth_range)
+        else:
+            lo = float(lz.min()) if lz.size else math.log(near)
+            hi = float(lz.max()) if lz.size else math.log(far)
+        while (math.floor(hi / width) - math.floor(lo / width) + 1) > p.max_bins - 2:
+            width *= 2.0
+        lz0 = (math.floor(lo / width) - 1) * width
+        B = int(math.floor(hi / width) - math.floor(lo / width) + 3)
+        scale = 1.0 / width
+        bins = np.clip(np.floor((lz - lz0) * scale), 0, B - 1).astype(np.int64)
         colpad = np.full((H + 2, W + 2), -1, dtype=np.int64)
         colpad[1:-1, 1:-1] = compact.reshape(H, W)
         point = np.zeros((B * npix, 6))
@@ -676,7 +674,7 @@ class FootprintModel:
         if w.ndim == 3:
             w = w[:, (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)]
         w = np.ascontiguousarray(w.reshape(len(ids), 6))
-        P = self._packed64()[ids]                           # (M, 14) float64
+        X = self._packed64()                                # (N, 14) float64, read at ids
         rot6 = _rot6_pair(R0, R0)
         dR = np.ascontiguousarray(tg[:, :3, :3])
         dtr = np.ascontiguousarray(tg[:, :3, 3])
@@ -694,7 +692,7 @@ class FootprintModel:
             rendered = self._reuse['rendered']
         else:
             front, z, a, det, level, rows, alpha, q, needed, zmin = _run(
-                'masked_prep', P, R0, t0, rot6, float(camera.fx), float(camera.fy),
+                'masked_prep', X, ids, R0, t0, rot6, float(camera.fx), float(camera.fy),
                 float(camera.cx), float(camera.cy), W, H, float(near), float(far),
                 float(p.blur), float(p.point_sigma), int(p.levels))
             if not front.size or not needed.any():
@@ -704,8 +702,8 @@ class FootprintModel:
                               depth_range=(float(z.min()), float(z.max())), needed=tt(needed))
             Kf = self._occlusion_factors(buf, tt(z), tt(level),
                                          (tt(rows).T, tt(alpha).T, tt(q).T),
-                                         tt(a), tt(det), tt(P[front, 9]),
-                                         tt(np.ascontiguousarray(P[front, 10:13])), noise)
+                                         tt(a), tt(det), tt(X[ids[front], 9]),
+                                         tt(X[ids[front], 10:13]), noise)
             Kg, Kd = np.zeros(len(ids)), np.zeros(len(ids))
             Kg[front] = Kf[0].double().numpy()
             Kd[front] = Kf[1].double().numpy()
@@ -717,9 +715,10 @@ class FootprintModel:
         lim_x = 1.3 * max(camera.cx + 0.5, W - 0.5 - camera.cx) / camera.fx
         lim_y = 1.3 * max(camera.cy + 0.5, H - 0.5 - camera.cy) / camera.fy
         val, O, G, A, seen = _run(
-            'utility_adjoint', P, w, Kg, Kd, R0, t0, rot6, float(camera.fx), float(camera.fy),
-            float(camera.cx), float(camera.cy), W, H, float(p.blur), float(p.edge_px),
-            float(lim_x), float(lim_y), float(near), float(far), _THREADS, nd > 0)
+            'utility_adjoint', X, ids, w, Kg, Kd, R0, t0, rot6, float(camera.fx),
+            float(camera.fy), float(camera.cx), float(camera.cy), W, H, float(p.blur),
+            float(p.edge_px), float(lim_x), float(lim_y), float(near), float(far), _THREADS,
+            nd > 0)
         # along each tangent (dR, dt): sum(O dR) - dt . (R G) + sum(A d rot6)
         d = (np.einsum('ab,kab->k', O, dR) - dtr @ (R0 @ G)
              + np.einsum('jm,kjm->k', A, drot6))

@@ -80,18 +80,16 @@ def _project2d(x, y, iz, cov, fx, fy, cx, cy, blur):
 
 
 def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, point_sigma,
-                 levels, lz0=0.0, scale=0.0, nbins=0):
+                 levels):
     """The splats the buffer scatters, as ``FootprintModel.buffer`` up to its bins: the rows
     of ``X`` (packed mean, covariance, ...) in front (near < z < far) whose 3-sigma box meets
     the image and, for a small one (level 0), whose centre's 3 x 3 meets a read pixel
     (``near_px``, (H * W,) bool; all True for every pixel). Returns their row indices and
-    u, v, a, b, c, 1/z (float64), pyramid level (as ``_project`` and ``_level``) and, given
-    ``nbins`` > 0, the depth bin of each, clip(floor((log z - lz0) scale), 0, nbins - 1) (else
-    zeros). Parallel over the rows (the selection, then a serial compaction in row order)."""
+    u, v, a, b, c, 1/z (float64) and pyramid level (as ``_project`` and ``_level``).
+    Parallel over the rows (the selection, then a serial compaction in row order)."""
     N = X.shape[0]
     full = np.empty((6, N))
     levf = np.empty(N, dtype=np.int64)
-    binf = np.zeros(N, dtype=np.int64)
     ok = np.zeros(N, dtype=np.bool_)
     for i in prange(N):
         x, y, zc = _to_camera(X, i, R, t)
@@ -122,16 +120,12 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
         full[4, i] = c
         full[5, i] = iz
         levf[i] = L
-        if nbins > 0:
-            binf[i] = int(min(max(math.floor((math.log(1.0 / iz) - lz0) * scale), 0.0),
-                              nbins - 1.0))
     m = 0
     for i in range(N):
         m += ok[i]
     keep = np.empty(m, dtype=np.int64)
     out = np.empty((6, m))
     lev = np.empty(m, dtype=np.int64)
-    bins = np.empty(m, dtype=np.int64)
     m = 0
     for i in range(N):
         if ok[i]:
@@ -139,9 +133,8 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
             for j in range(6):
                 out[j, m] = full[j, i]
             lev[m] = levf[i]
-            bins[m] = binf[i]
             m += 1
-    return keep, out, lev, bins
+    return keep, out, lev
 
 
 def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1,
@@ -602,9 +595,10 @@ def _row6_times(A, i, j0, m6):
     return s0, s1, s2, s3, s4, s5
 
 
-def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigma, levels):
-    """The no-gradient part of ``FootprintModel._terms`` for the masked Gaussians, one row of
-    ``P`` (mean, covariance (6), opacity, colour) each: which are in front (near < z < far,
+def masked_prep(X, ids, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigma,
+                levels):
+    """The no-gradient part of ``FootprintModel._terms`` for the masked Gaussians, the rows
+    ``ids`` of the packed map ``X`` (mean, covariance (6), opacity, colour): which are in front (near < z < far,
     opacity >= 1/255), and for those, in order, their depth, 2D covariance (a, det), pyramid
     level and 3 x 3 samples as ``_samples(..., _sample_step(...), with_q=True)``, one row per
     Gaussian (flat pixel (n, 9), alpha (n, 9), Mahalanobis q (n, 9): the transposes of the
@@ -612,14 +606,15 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
     run); and the (H * W,) pixels the samples read.
     Returns (front positions, z, a, det, level, rows, alpha, q, needed, z_min of those with a
     sample in the image (inf if none))."""
-    M = P.shape[0]
+    M = ids.shape[0]
     infront = np.zeros(M, dtype=np.bool_)
     for i in prange(M):
-        d0 = P[i, 0] - t[0]
-        d1 = P[i, 1] - t[1]
-        d2 = P[i, 2] - t[2]
+        g = ids[i]
+        d0 = X[g, 0] - t[0]
+        d1 = X[g, 1] - t[1]
+        d2 = X[g, 2] - t[2]
         zc = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
-        infront[i] = zc > near and zc < far and P[i, 9] >= ALPHA_MIN
+        infront[i] = zc > near and zc < far and X[g, 9] >= ALPHA_MIN
     n = 0
     for i in range(M):
         n += infront[i]
@@ -638,10 +633,10 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
     q = np.empty((n, 9))
     had = np.zeros(n, dtype=np.bool_)
     for j in prange(n):
-        i = front[j]
-        x, y, zc = _to_camera(P, i, R, t)
+        i = ids[front[j]]
+        x, y, zc = _to_camera(X, i, R, t)
         iz = 1.0 / zc
-        u, v, a, b, c = _project2d(x, y, iz, _row6_times(P, i, 3, rot6), fx, fy, cx, cy, blur)
+        u, v, a, b, c = _project2d(x, y, iz, _row6_times(X, i, 3, rot6), fx, fy, cx, cy, blur)
         det = max(a * c - b * b, 1e-12)
         sig = math.sqrt(0.5 * (a + c))
         L = 0
@@ -658,7 +653,7 @@ def masked_prep(P, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigm
         qc = a / det
         ru = np.rint(u)
         rv = np.rint(v)
-        o = P[i, 9]
+        o = X[i, 9]
         for dy in range(3):
             py = rv + (dy - 1.0) * step
             ey = py - v
@@ -697,7 +692,7 @@ masked_prep, masked_prep_par = _variants(masked_prep)
 _NACC = 50   # utility_adjoint's per-thread sums: value, O (9), G (3), A (36), seen
 
 
-def utility_adjoint(P, Wt, Kg, Kd, R, t, rot6, fx, fy, cx, cy, W, H, blur, edge_px, lim_x,
+def utility_adjoint(X, ids, Wt, Kg, Kd, R, t, rot6, fx, fy, cx, cy, W, H, blur, edge_px, lim_x,
                     lim_y, near, far, nch, with_grad=True):
     """sum_i tr(H_i W_i) of ``FootprintModel.utility`` with the factors K held fixed (the
     closed-form entries of ``_entries``) and what its derivative w.r.t. the camera pose
@@ -709,29 +704,30 @@ def utility_adjoint(P, Wt, Kg, Kd, R, t, rot6, fx, fy, cx, cy, W, H, blur, edge_
     (dR, dt) the derivative is sum(O * dR) - dt . (R G) + sum(A * d rot6)
     (:meth:`FootprintModel.utility_grad`).
 
-    ``P`` (M, 14): the masked Gaussians' packed rows (log opacity last); ``Wt`` (M, 6) their
+    ``X[ids]`` (M, 14): the masked Gaussians' packed rows (log opacity last); ``Wt`` (M, 6) their
     world-frame weights' unique entries; ``Kg``, ``Kd`` (M,) their factors (0: none); ``R``, ``t``
     the camera-to-world rotation and position, ``rot6`` = ``_rot6(R)``; ``nch`` threads
     (each sums a contiguous block of Gaussians; the blocks are added in order); without
     ``with_grad`` only the value (O, G, A zero).
     Returns (value, O, G, A, number of masked Gaussians seen)."""
-    M = P.shape[0]
+    M = ids.shape[0]
     acc = np.zeros((nch, _NACC))
     e2 = edge_px * edge_px
     for ch in prange(nch):
         for i in range(ch * M // nch, (ch + 1) * M // nch):
-            o = P[i, 9]
+            g = ids[i]
+            o = X[g, 9]
             if not o >= ALPHA_MIN:
                 continue
-            m0 = P[i, 0] - t[0]
-            m1 = P[i, 1] - t[1]
-            m2 = P[i, 2] - t[2]
+            m0 = X[g, 0] - t[0]
+            m1 = X[g, 1] - t[1]
+            m2 = X[g, 2] - t[2]
             z = m0 * R[0, 2] + m1 * R[1, 2] + m2 * R[2, 2]
             if not (z > near and z < far):
                 continue
             x = m0 * R[0, 0] + m1 * R[1, 0] + m2 * R[2, 0]
             y = m0 * R[0, 1] + m1 * R[1, 1] + m2 * R[2, 1]
-            s00, s01, s02, s11, s12, s22 = _row6_times(P, i, 3, rot6)
+            s00, s01, s02, s11, s12, s22 = _row6_times(X, g, 3, rot6)
             iz = 1.0 / z
             tx = x * iz
             ty = y * iz
@@ -906,7 +902,7 @@ def utility_adjoint(P, Wt, Kg, Kd, R, t, rot6, fx, fy, cx, cy, W, H, blur, edge_
             acc[ch, 11] += g_y
             acc[ch, 12] += g_z
             for j in range(6):
-                cj = P[i, 3 + j]
+                cj = X[g, 3 + j]
                 wj = Wt[i, j]
                 r = 13 + 6 * j
                 acc[ch, r] += cj * g_s00 + wj * E0
