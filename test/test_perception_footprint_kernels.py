@@ -263,6 +263,12 @@ def test_hidden_samples_are_dropped_without_changing_I(plant_map):
         tau_keep, tau_drop = b_keep['vol'][1].numpy(), b_drop['vol'][1].numpy()
         assert (tau_drop <= tau_keep).all()
         assert (tau_drop < tau_keep).sum() > 0.1 * (tau_keep > 0).sum()
+        torch.set_num_threads(2)   # the drops are the same on two threads, bit for bit
+        try:
+            b2 = drop.buffer(T[:3, :3], T[:3, 3], CAM, 0.05, 50.0, depth_range=(0.3, 3.0))
+        finally:
+            torch.set_num_threads(1)
+        assert torch.equal(b2['vol'], b_drop['vol']) and torch.equal(b2['pix'], b_drop['pix'])
         v0, G0, d0 = keep.utility_grad(T0, ids, w, CAM, SensorNoise())
         v1, G1, d1 = drop.utility_grad(T0, ids, w, CAM, SensorNoise())
         assert d0 == d1 and d0['visible'] > 1000 and v0 > 0
