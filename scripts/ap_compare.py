@@ -64,10 +64,12 @@ def main():
     rs = rows(by, v_des)
     for k, s, g, r_so, r_c, head in rs:
         print(f'{k:8s} {s} {fmt(g.get("ours", math.nan))} {fmt(g.get("caap", math.nan))} '
-              f'{fmt(g.get("safety-only", math.nan))} |    {r_so:5.2f}     {r_c:5.2f} |  {head:5.2f}')
+              f'{fmt(g.get("safety-only", math.nan))} |    {r_so:5.2f}     {r_c:5.2f} |  '
+              f'{head:5.2f}')
     (mso, nso), (mc, nc), (mh, nh) = (median([r[i] for r in rs]) for i in (3, 4, 5))
+    low = min((r[5] for r in rs if math.isfinite(r[5])), default=math.nan)
     print(f'medians: ours/safety-only {mso:.2f} ({nso} runs both reached), ours/CAAP {mc:.2f} '
-          f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {min(r[5] for r in rs if math.isfinite(r[5])):.2f})')
+          f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {low:.2f})')
 
 
 if __name__ == '__main__':

@@ -7,9 +7,9 @@ dominant Gaussians there (``SafetyBarrier.attention``, top ``--top``): soft-min 
 normalised position std (1 = prior), distance to the robot centre, bearing from the heading
 (in the camera's horizontal FOV or not) and whether the surface faces the robot
 (normal . (robot - mean) > 0), and its elevation from the (level) camera against the vertical
-half-FOV: outside it no heading of the robot sees it from there. A stand-off whose dominant Gaussians are uncertain, facing
-and in view would end as the views inform them; one whose are out of view or turned away
-does not, whatever the robot looks at straight ahead.
+half-FOV: outside it no heading of the robot sees it from there. A stand-off whose dominant
+Gaussians are uncertain, facing and in view would end as the views inform them; one whose
+are out of view or turned away does not, whatever the robot looks at straight ahead.
 
     .venv/bin/python scripts/ap_standoff.py room 1 safety-only --set risk_inflation=false
 """

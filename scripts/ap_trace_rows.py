@@ -2,8 +2,8 @@
 """Which QP rows hold the robot back in one active-perception trial.
 
 Runs one trial of ``semsafe experiment active-perception`` (in process, the experiment's own
-``run_trial``) with every ``CbfQpController.step`` recorded, and prints, over the steps where
-the QP drove > 0.05 m/s below the nominal speed ("slowed", as slowed_fraction) and the
+``run_trial``) with every control step (``step_with_row``) recorded, and prints, over the
+steps where the QP drove > 0.05 m/s below the nominal speed ("slowed", as slowed_fraction) and the
 others: how often each row was active, and for the perception row the derivative of h_p
 along the heading (d h_p / d forward, its coefficient of v in the unicycle's row) and in yaw
 (of omega), and h_p.
@@ -16,7 +16,6 @@ import math
 import numpy as np
 
 from semsafe_ros.cli.experiment import parse_overrides
-from semsafe_ros.control import cbf_qp
 from semsafe_ros.experiments import active_perception as ap
 
 
@@ -29,22 +28,22 @@ def main():
     a = p.parse_args()
     s = ap.Settings(**parse_overrides(ap.Settings, a.set))
     rec = []
-    step = cbf_qp.CbfQpController.step
+    step = ap.step_with_row
 
-    def recording(self, x, u_ref, bv, perception=None, **kw):
-        r = step(self, x, u_ref, bv, perception=perception, **kw)
+    def recording(ctrl, x, u_ref, bv, row, yield_to_safety):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety)
         fwd = yaw = h_p = math.nan
-        if perception is not None:
-            g = np.asarray(perception[1], float)
+        if sent is not None:
+            g = np.asarray(sent[1], float)
             fwd = float(g[:2] @ [math.cos(x[2]), math.sin(x[2])])
-            yaw, h_p = float(g[3]), float(perception[0])
+            yaw, h_p = float(g[3]), float(sent[0])
         rec.append((set(r.active), fwd, yaw, h_p))
-        return r
-    cbf_qp.CbfQpController.step = recording
+        return r, sent
+    ap.step_with_row = recording
     try:
         tr = ap.run_trial(s, a.kind, a.seed, a.method)
     finally:
-        cbf_qp.CbfQpController.step = step
+        ap.step_with_row = step
     slow = tr.u[:, 0] < tr.u_ref[:, 0] - 0.05
     print(f'{a.kind} {a.seed} {a.method} {" ".join(a.set)}: goal time {tr.goal_time:.1f} s, '
           f'{len(tr.h_s)} steps, slowed {slow.mean():.2f}')

@@ -74,8 +74,9 @@ def main():
     against = pa & (np.abs(w_ref) > 0.1) & (w * np.sign(w_ref) < 0.5 * np.abs(w_ref))
     held = np.array([r['held'] for r in rec])
     print(f'row held back (yield to safety) {held.mean():.2f} of steps')
+    v_against = v[against].mean() if against.any() else math.nan
     print(f'perception active {pa.mean():.2f} of steps; with |omega_ref| > 0.1 and omega short '
-          f'of half of it: {against.mean():.2f} ({against.sum()} steps, v {v[against].mean() if against.any() else math.nan:.2f}); '
+          f'of half of it: {against.mean():.2f} ({against.sum()} steps, v {v_against:.2f}); '
           f'safety active {sa.mean():.2f}; both {np.mean(pa & sa):.2f}')
 
 

@@ -68,5 +68,16 @@ def test_the_trial_reports_the_yielded_fraction():
     s = ap.Settings.quick(steps=12, perception_every=3, ours_yield_to_safety=True)
     tr = ap.run_trial(s, 'room', 0, 'ours')
     assert 0.0 <= tr.summary['yielded_fraction'] <= 1.0
-    off = ap.run_trial(ap.Settings.quick(steps=12, perception_every=3), 'room', 0, 'ours')
+    off = ap.run_trial(ap.Settings.quick(steps=12, perception_every=3,
+                                         ours_yield_to_safety=False), 'room', 0, 'ours')
     assert off.summary['yielded_fraction'] == 0.0
+
+
+def test_defaults_are_the_yaw_only_row_that_yields_and_the_table_says_so():
+    s = ap.Settings()
+    assert s.ours_yield_to_safety and not s.ours_position_gradient
+    _, _, notes = ap.tables(s, [])
+    assert "ours' row with its yaw part alone, held back where the safety row binds" in notes
+    _, _, old = ap.tables(ap.Settings(ours_position_gradient=True, ours_yield_to_safety=False),
+                          [])
+    assert "ours' row with its full pose gradient," in old

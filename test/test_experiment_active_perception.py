@@ -322,7 +322,7 @@ def test_yaw_only_row_keeps_the_heading_part_of_the_gradient_alone():
     """ours_position_gradient=False: the row steers the camera only (d h_p / d yaw), as
     CAAP's default, so driving past what the camera looks at cannot brake the robot."""
     v = _value(0.4, [-2.4, 0.7, 0.1, 0.9])
-    h_full, g_full = ap.ours_row(v, ap.Settings())
+    h_full, g_full = ap.ours_row(v, ap.Settings(ours_position_gradient=True))
     h_yaw, g_yaw = ap.ours_row(v, ap.Settings(ours_position_gradient=False))
     assert h_full == h_yaw == pytest.approx(0.2)
     np.testing.assert_array_equal(g_full, [-2.4, 0.7, 0.1, 0.9])
@@ -371,8 +371,8 @@ def test_empty_evaluations_leave_the_qp_without_a_perception_row(monkeypatch):
     assert sm['perception_periods'] == 4 and sm['empty_rows_skipped'] == 4
     assert sm['row_share'] == 0.0 and sm['perception_rows'] == 0
     assert np.isnan(tr.h_p).all() and not tr.binding.any() and math.isnan(sm['mean_h_p'])
-    old = ap.run_trial(ap.Settings.quick(steps=12, perception_every=3, skip_empty_rows=False),
-                       'room', 0, 'ours')
+    old = ap.run_trial(ap.Settings.quick(steps=12, perception_every=3, skip_empty_rows=False,
+                                         ours_yield_to_safety=False), 'room', 0, 'ours')
     assert old.summary['row_share'] == 1.0 and old.summary['empty_rows_skipped'] == 0
     assert old.summary['perception_rows'] == 12
     assert old.summary['mean_h_p'] == pytest.approx(-s.info_threshold)

@@ -46,7 +46,9 @@ CAAP holds n and sends ``CaapValue.row_at(pose)``, h_p at the current heading):
 
 - ``ours``: :class:`~semsafe_ros.perception.utility.PerceptionUtility` on the
   current map with the trajectory mask on the current A* path (the next
-  ``horizon`` metres), ``h_p = I - I_c`` and its pose gradient;
+  ``horizon`` metres), ``h_p = I - I_c`` and its yaw derivative (the pose gradient in
+  full with ``ours_position_gradient``), the row held back in steps where the safety row
+  already binds (``ours_yield_to_safety``, :func:`step_with_row`);
 - ``caap``: :class:`~semsafe_ros.perception.caap.CaapField` on the same map,
   ``h_p = <heading, n> - cos 45 deg`` with ``n`` the ascent direction of the
   expected-information field;
@@ -145,7 +147,11 @@ class Settings:
     # row turns the camera and leaves the speed to the task and the safety row, as CAAP's
     # default). In full, driving past what the camera looks at lowers I (d h_p / d forward
     # about -2.4 per m at h_p ~ 0, scripts/ap_trace_rows.py), so the row itself caps v.
-    ours_position_gradient: bool = True
+    # Default False (was True) since the full-setting ours-only runs of 2026-12-21 (default
+    # setting otherwise, the same code, docs/simulator.md): full gradient 13/15 reached,
+    # 1.06x safety-only's goal time (1.00-1.70); full + ours_yield_to_safety 14/15, 1.01x;
+    # yaw only + ours_yield_to_safety 15/15, 1.00x (0.94-1.02).
+    ours_position_gradient: bool = False
     # Trigger, the same for both perception methods: a perception row only in the periods
     # when some obstacle Gaussian within trigger_radius of the next `horizon` m of the A* path
     # has a normalised position std >= trigger_sigma (1 = prior); 0: a row every period
@@ -179,7 +185,8 @@ class Settings:
     # pursuit's turn because the slack that turning takes costs more than the tracking error
     # (room 2: at rest with h_s = 0 from 8 to 17.5 s). Information can only buy speed before
     # the barrier binds; once it binds the turn the task asks for is what frees the robot.
-    ours_yield_to_safety: bool = False
+    # Default True (was False) with ours_position_gradient=False, from the same runs.
+    ours_yield_to_safety: bool = True
     # QpParams.perception_min_h_s for both perception methods (the QP is shared): no
     # perception row while h_s is below this [m] (the ROS controller node's default is
     # 0.15); -inf: always a row (the runs before this setting).
@@ -858,7 +865,10 @@ def _setup_note(s: Settings) -> str:
             f'row every {s.perception_every} steps (ours: held between; CAAP: n held, h_p at '
             f'the current heading), mask on the next {s.horizon} '
             f'm of the A* path, I_c = {s.info_threshold}, information model {model!r} (gradient '
-            f'{s.gradient!r}), {trig}. A run ends at the goal, at the time limit or when it has '
+            f'{s.gradient!r}), ours\' row with '
+            f'{"its full pose gradient" if s.ours_position_gradient else "its yaw part alone"}'
+            f'{", held back where the safety row binds" if s.ours_yield_to_safety else ""}, '
+            f'{trig}. A run ends at the goal, at the time limit or when it has '
             f'moved < 0.1 m in {s.stall_time:g} s. Ground truth from the scene meshes.')
 
 
