@@ -483,7 +483,7 @@ class FootprintModel:
                                        cols, W, H, int(p.levels))
         bg = (np.zeros(3) if background is None
               else np.asarray(background, dtype=np.float64).reshape(3))
-        vol, pix = _run('composite', total, B, npix, bg)
+        vol, pix = _run('composite', total, B, npix, bg, float(p.hidden_tau))
         return {'vol': torch.from_numpy(vol).T, 'pix': torch.from_numpy(pix),
                 'np': (vol, pix, compact), 'lz0': lz0, 'scale': scale, 'bins': B,
                 'compact': torch.from_numpy(compact), 'npix': npix, 'rendered': rendered}

@@ -285,16 +285,21 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
                 depth[cc] += out[base + cc, 0]
 
 
-def composite(total, B, npix, bg):
+def composite(total, B, npix, bg, hidden_tau=np.inf):
     """Front-to-back compositing of the (bins x read pixels, 7) volume (tau, tau2, tau z,
     tau z^2, tau c) as ``FootprintModel.buffer``: returns ``vol`` (B * npix, 13) (lam2, the
     7 inputs, A_behind, U_behind, C_behind) and ``pix`` (2, npix) (silhouette, sum w z).
-    Parallel over the pixels."""
+    A bin behind more than ``hidden_tau`` of optical depth is hidden, as in the point
+    scatter: it weighs 0 in the silhouette and in the composites in front (for them its weight
+    was below e^-hidden_tau) and its own composites are those of an opaque bin (only hidden
+    samples, which the occlusion factors skip, read them; its lam2 stays exact, they test
+    it). Parallel over the pixels."""
     vol = np.empty((B * npix, 13))
     pix = np.empty((2, npix))
     for p in prange(npix):
         lam = np.empty(B)
         wb = np.empty(B)
+        Tp = np.empty(B)   # the transmittance past each bin
         zm = np.empty(B)
         cm = np.empty((B, 3))
         cs = 0.0
@@ -316,7 +321,14 @@ def composite(total, B, npix, bg):
             vol[r, 0] = cs2 - tb2
             cs += tb
             lam[j] = cs - tb
-            wb[j] = math.exp(-lam[j]) * (1.0 - math.exp(-tb))
+            if lam[j] > hidden_tau:
+                wb[j] = 0.0
+                Tp[j] = 0.0
+            else:
+                e_front = math.exp(-lam[j])
+                e_bin = math.exp(-tb)
+                wb[j] = e_front * (1.0 - e_bin)
+                Tp[j] = e_front * e_bin
             for ch in range(7):
                 vol[r, 1 + ch] = total[r, ch]
             S_w += wb[j]
@@ -338,7 +350,7 @@ def composite(total, B, npix, bg):
             c_wc0 += wb[j] * cm[j, 0]
             c_wc1 += wb[j] * cm[j, 1]
             c_wc2 += wb[j] * cm[j, 2]
-            Tpast = math.exp(-(lam[j] + total[r, 0]))
+            Tpast = Tp[j]
             if Tpast > 1e-12:
                 A_b = min(max((S_w - c_w) / Tpast, 0.0), 1.0)
                 U_b = (S_wz - c_wz) / Tpast
