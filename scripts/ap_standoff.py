@@ -48,8 +48,8 @@ def main():
     step = ap.step_with_row
     count = {'k': 0, 'hits': 0}
 
-    def probe(ctrl, x, u_ref, bv, row, yield_to_safety):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety)
+    def probe(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
         k = count['k']
         count['k'] += 1
         if bv.bound_low < a.h and r.u[0] < 0.05:

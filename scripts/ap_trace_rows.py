@@ -30,8 +30,8 @@ def main():
     rec = []
     step = ap.step_with_row
 
-    def recording(ctrl, x, u_ref, bv, row, yield_to_safety):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety)
+    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
         fwd = yaw = h_p = math.nan
         if sent is not None:
             g = np.asarray(sent[1], float)

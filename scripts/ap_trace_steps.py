@@ -35,8 +35,8 @@ def main():
     rec = []
     step = ap.step_with_row
 
-    def recording(ctrl, x, u_ref, bv, row, yield_to_safety):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety)
+    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
         c, sn = math.cos(x[2]), math.sin(x[2])
         g = np.asarray(bv.grad, float)
         hp = dyaw = math.nan

@@ -81,3 +81,18 @@ def test_defaults_are_the_yaw_only_row_that_yields_and_the_table_says_so():
     _, _, old = ap.tables(ap.Settings(ours_position_gradient=True, ours_yield_to_safety=False),
                           [])
     assert "ours' row with its full pose gradient," in old
+
+
+def test_keep_turn_sends_the_turn_the_task_asks_for():
+    """ours_keep_turn: where the answer without the row turns and the row's answer turns
+    less that way, the answer without the row is sent; a row that turns further is kept."""
+    free = _safety(0.8, 0.2)                      # the safety row is slack
+    assert not ap.Settings().ours_keep_turn
+    held, _ = ap.step_with_row(_qp(), X, U_REF, free, ROW, True)
+    assert held.u[1] < 0.05                      # the row holds the left turn back
+    r, sent = ap.step_with_row(_qp(), X, U_REF, free, ROW, True, keep_turn=True)
+    assert sent is None and r.u[1] == pytest.approx(U_REF[1], abs=1e-4)
+    further = (-0.2, np.array([0.0, 0.0, 0.0, 1.0]))   # asks for omega >= 0.2 + more
+    r, sent = ap.step_with_row(_qp(), X, np.array([0.5, 0.1]), free, further, True,
+                               keep_turn=True)
+    assert sent is further and r.u[1] > 0.1 + 1e-3

@@ -191,6 +191,11 @@ class Settings:
     # perception row while h_s is below this [m] (the ROS controller node's default is
     # 0.15); -inf: always a row (the runs before this setting).
     perception_min_h_s: float = -math.inf
+    # Ours: the row may not hold back a turn the task asks for. Where the step's answer
+    # without the row turns (|omega| > 0.05 rad/s) and the row's answer turns less in that
+    # direction, the answer without the row is sent (step_with_row). Off by default (tried:
+    # docs/simulator.md).
+    ours_keep_turn: bool = False
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     seed: int = 0
@@ -517,7 +522,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         elif caap_value is not None:   # CAAP between refreshes: n held, h_p at this heading
             row = caap_value.row_at(pose)
         r, sent = step_with_row(ctrl, x, u_ref, bv, row,
-                                method == 'ours' and s.ours_yield_to_safety)
+                                method == 'ours' and s.ours_yield_to_safety,
+                                keep_turn=method == 'ours' and s.ours_keep_turn)
         yielded += int(row is not None and sent is None)
         failures += int(not r.ok)
         rec = world.step(r.u)
@@ -558,18 +564,24 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     return tr
 
 
-def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool):
+def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool, keep_turn: bool = False):
     """(QP result, the perception row it was given or None) for one control step.
 
     With ``yield_to_safety`` and a row, the step is first solved without it; when the safety
     row is active in that answer (the barrier caps the input the task asks for) that answer
     is sent and the row is not: information is sought only where the barrier leaves the
-    nominal free (:attr:`Settings.ours_yield_to_safety`)."""
-    if row is not None and yield_to_safety:
-        r = ctrl.step(x, u_ref, bv, perception=None)
-        if 'safety' in r.active:
-            return r, None
+    nominal free (:attr:`Settings.ours_yield_to_safety`). With ``keep_turn`` the answer
+    without the row is also sent where it turns (|omega| > 0.05 rad/s, unicycle) and the
+    row's answer turns less that way (:attr:`Settings.ours_keep_turn`)."""
+    r0 = None
+    if row is not None and (yield_to_safety or keep_turn):
+        r0 = ctrl.step(x, u_ref, bv, perception=None)
+        if yield_to_safety and 'safety' in r0.active:
+            return r0, None
     r = ctrl.step(x, u_ref, bv, perception=row)
+    if keep_turn and r0 is not None and abs(r0.u[1]) > 0.05 \
+            and (r.u[1] - r0.u[1]) * math.copysign(1.0, r0.u[1]) < -1e-6:
+        return r0, None
     return r, (row if row is not None and r.h_p is not None else None)
 
 
