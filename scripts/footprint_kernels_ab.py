@@ -74,7 +74,9 @@ def main():
     suffix = '_par' if args.threads > 1 else ''
     for kernel, a in recorded.items():
         a = [args.threads if x is footprint._THREADS else x for x in a]
-        f_old, f_new = getattr(old, kernel + suffix), getattr(new, kernel + suffix)
+        # (a kernel that had no parallel variant then: its serial one)
+        f_old = getattr(old, kernel + suffix, getattr(old, kernel))
+        f_new = getattr(new, kernel + suffix)
         # an older kernel without the newer trailing arguments (hidden_tau) gets the rest
         n_old = f_old.py_func.__code__.co_argcount
 

@@ -479,8 +479,8 @@ class FootprintModel:
         point = np.zeros((B * npix, 6))
         _run('point_scatter', point, u, v, a, b, c, iz, level, X, kk, bins, colpad.reshape(-1),
              npix, W, H, _THREADS, float(p.hidden_tau))
-        total = self._nb.pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix,
-                                       cols, W, H, int(p.levels))
+        total = _run('pyramid_total', point, u, v, a, b, c, iz, level, X, kk, bins, B, npix,
+                     cols, W, H, int(p.levels))
         bg = (np.zeros(3) if background is None
               else np.asarray(background, dtype=np.float64).reshape(3))
         vol, pix = _run('composite', total, B, npix, bg, float(p.hidden_tau))

@@ -936,17 +936,17 @@ utility_adjoint, utility_adjoint_par = _variants(utility_adjoint)
 
 # ---- the buffer's pyramid levels (the splats larger than a pixel) ---------------------------
 
-@njit(cache=True, nogil=True)
 def pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix, cols, W, H, levels):
     """The (bins x read pixels, 7) volume of ``FootprintModel.buffer`` (tau, tau2, tau z,
     tau z^2, tau c) from the point samples ``point`` (bins x read pixels, 6: tau2 = 2 tau
     there) plus the splats of levels >= 1, as the torch code: each scatters bilinearly at
     its level (a cell of 2^L px gains -log(1 - mass w / 4^L) per corner), the levels are
     summed top-down with one 2x bilinear upsample per step (``_up2``) and the last upsample
-    is evaluated at the read pixels ``cols`` only (``_up2_at``). Bins no splat of a level
-    at or above reaches are skipped (zeros upsample to zeros)."""
+    is evaluated at the read pixels ``cols`` only (``_up2_at``). Levels above a bin's
+    coarsest splat are zero and skipped (zeros upsample to zeros). Parallel over the bins
+    (each holds its own levels; the same sums in the same order as one pass)."""
     total = np.empty((B * npix, 7))
-    for r in range(B * npix):
+    for r in prange(B * npix):
         total[r, 0] = point[r, 0]
         total[r, 1] = 2.0 * point[r, 0]
         for ch in range(5):
@@ -954,91 +954,97 @@ def pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix, cols, W
     n = u.shape[0]
     if levels <= 1:
         return total
-    big = 0
+    # the big splats by bin, in splat order (a stable counting sort)
+    start = np.zeros(B + 1, dtype=np.int64)
     for g in range(n):
-        big += level[g] > 0
-    if big == 0:
+        if level[g] > 0:
+            start[bins[g] + 1] += 1
+    if start.sum() == 0:
         return total
-    occ = np.zeros(B, dtype=np.bool_)
-    coarse = np.zeros((B, 1, 1, 7))
-    hs = 1
-    ws = 1
-    have = False
-    for L in range(levels - 1, 0, -1):
-        s = float(2 ** L)
-        WL = -(-W // 2 ** L)
-        HL = -(-H // 2 ** L)
-        vol = np.zeros((B, HL, WL, 7))
-        if have:   # the coarser levels, upsampled 2x onto this one
-            for bb in range(B):
-                if occ[bb]:
-                    _up2_bin(coarse, bb, hs, ws, vol, HL, WL)
-        for g in range(n):
-            if level[g] != L:
-                continue
-            det = max(a[g] * c[g] - b[g] * b[g], 1e-12)
-            o = X[kk[g], 9]
-            mass = o * (2.0 * math.pi) * math.sqrt(det)
-            mass_sq = 2.0 * mass - o * o * math.pi * math.sqrt(det)
-            uL = (u[g] + 0.5) / s - 0.5
-            vL = (v[g] + 0.5) / s - 0.5
-            x0 = math.floor(uL)
-            y0 = math.floor(vL)
-            fu = uL - x0
-            fv = vL - y0
-            mL = mass / (s * s)
-            m2L = mass_sq / (s * s)
-            z = 1.0 / iz[g]
-            bb = bins[g]
-            occ[bb] = True
-            for corner in range(4):
-                dx = corner % 2
-                dy = corner // 2
-                w = (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)
-                xx = int(x0) + dx
-                yy = int(y0) + dy
-                if not (xx >= 0 and xx < WL and yy >= 0 and yy < HL):
+    for j in range(B):
+        start[j + 1] += start[j]
+    order = np.empty(start[B], dtype=np.int64)
+    fill = start[:B].copy()
+    for g in range(n):
+        if level[g] > 0:
+            order[fill[bins[g]]] = g
+            fill[bins[g]] += 1
+    for bb in prange(B):
+        if start[bb] == start[bb + 1]:
+            continue
+        coarse = np.zeros((1, 1, 7))
+        hs = 1
+        ws = 1
+        have = False   # a coarser level of this bin holds a splat
+        for L in range(levels - 1, 0, -1):
+            s = float(2 ** L)
+            WL = -(-W // 2 ** L)
+            HL = -(-H // 2 ** L)
+            vol = np.zeros((HL, WL, 7))
+            if have:   # the coarser levels, upsampled 2x onto this one
+                _up2(coarse, hs, ws, vol, HL, WL)
+            for jj in range(start[bb], start[bb + 1]):
+                g = order[jj]
+                if level[g] != L:
                     continue
-                tau = -math.log1p(-min(mL * w, ALPHA_MAX))
-                tau2 = -math.log1p(-min(m2L * w, ALPHA_MAX))
-                vol[bb, yy, xx, 0] += tau
-                vol[bb, yy, xx, 1] += tau2
-                vol[bb, yy, xx, 2] += tau * z
-                vol[bb, yy, xx, 3] += tau * (z * z)
-                for ch in range(3):
-                    vol[bb, yy, xx, 4 + ch] += tau * X[kk[g], 10 + ch]
-        coarse = vol
-        hs = HL
-        ws = WL
-        have = True
-    # the last upsample (level 1 -> pixels), at the read pixels
-    for j in range(npix):
-        yy = cols[j] // W
-        xx = cols[j] - yy * W
-        sy = max((yy + 0.5) * 0.5 - 0.5, 0.0)
-        sx = max((xx + 0.5) * 0.5 - 0.5, 0.0)
-        y0 = int(math.floor(sy))
-        x0 = int(math.floor(sx))
-        ly = sy - y0
-        lx = sx - x0
-        y1 = min(y0 + 1, hs - 1)
-        x1 = min(x0 + 1, ws - 1)
-        for bb in range(B):
-            if not occ[bb]:
-                continue
+                have = True
+                det = max(a[g] * c[g] - b[g] * b[g], 1e-12)
+                o = X[kk[g], 9]
+                mass = o * (2.0 * math.pi) * math.sqrt(det)
+                mass_sq = 2.0 * mass - o * o * math.pi * math.sqrt(det)
+                uL = (u[g] + 0.5) / s - 0.5
+                vL = (v[g] + 0.5) / s - 0.5
+                x0 = math.floor(uL)
+                y0 = math.floor(vL)
+                fu = uL - x0
+                fv = vL - y0
+                mL = mass / (s * s)
+                m2L = mass_sq / (s * s)
+                z = 1.0 / iz[g]
+                for corner in range(4):
+                    dx = corner % 2
+                    dy = corner // 2
+                    w = (fu if dx else 1.0 - fu) * (fv if dy else 1.0 - fv)
+                    xx = int(x0) + dx
+                    yy = int(y0) + dy
+                    if not (xx >= 0 and xx < WL and yy >= 0 and yy < HL):
+                        continue
+                    tau = -math.log1p(-min(mL * w, ALPHA_MAX))
+                    tau2 = -math.log1p(-min(m2L * w, ALPHA_MAX))
+                    vol[yy, xx, 0] += tau
+                    vol[yy, xx, 1] += tau2
+                    vol[yy, xx, 2] += tau * z
+                    vol[yy, xx, 3] += tau * (z * z)
+                    for ch in range(3):
+                        vol[yy, xx, 4 + ch] += tau * X[kk[g], 10 + ch]
+            coarse = vol
+            hs = HL
+            ws = WL
+        # the last upsample (level 1 -> pixels), at the read pixels
+        for j in range(npix):
+            yy = cols[j] // W
+            xx = cols[j] - yy * W
+            sy = max((yy + 0.5) * 0.5 - 0.5, 0.0)
+            sx = max((xx + 0.5) * 0.5 - 0.5, 0.0)
+            y0 = int(math.floor(sy))
+            x0 = int(math.floor(sx))
+            ly = sy - y0
+            lx = sx - x0
+            y1 = min(y0 + 1, hs - 1)
+            x1 = min(x0 + 1, ws - 1)
             r = bb * npix + j
             for ch in range(7):
-                total[r, ch] += ((1 - ly) * ((1 - lx) * coarse[bb, y0, x0, ch]
-                                             + lx * coarse[bb, y0, x1, ch])
-                                 + ly * ((1 - lx) * coarse[bb, y1, x0, ch]
-                                         + lx * coarse[bb, y1, x1, ch]))
+                total[r, ch] += ((1 - ly) * ((1 - lx) * coarse[y0, x0, ch]
+                                             + lx * coarse[y0, x1, ch])
+                                 + ly * ((1 - lx) * coarse[y1, x0, ch]
+                                         + lx * coarse[y1, x1, ch]))
     return total
 
 
-@njit(cache=True, nogil=True)
-def _up2_bin(src, bb, hs, ws, dst, h, w):
-    """dst[bb] += the 2x bilinear upsample (align_corners False, clamped at the border,
-    cropped to h x w) of src[bb] (hs x ws), as ``torch.nn.functional.interpolate``."""
+@njit(cache=True, nogil=True, inline='always')
+def _up2(src, hs, ws, dst, h, w):
+    """dst += the 2x bilinear upsample (align_corners False, clamped at the border, cropped
+    to h x w) of src (hs x ws x 7), as ``torch.nn.functional.interpolate``."""
     for y in range(h):
         sy = max((y + 0.5) * 0.5 - 0.5, 0.0)
         y0 = int(math.floor(sy))
@@ -1050,7 +1056,8 @@ def _up2_bin(src, bb, hs, ws, dst, h, w):
             lx = sx - x0
             x1 = min(x0 + 1, ws - 1)
             for ch in range(7):
-                dst[bb, y, x, ch] += ((1 - ly) * ((1 - lx) * src[bb, y0, x0, ch]
-                                                  + lx * src[bb, y0, x1, ch])
-                                      + ly * ((1 - lx) * src[bb, y1, x0, ch]
-                                              + lx * src[bb, y1, x1, ch]))
+                dst[y, x, ch] += ((1 - ly) * ((1 - lx) * src[y0, x0, ch] + lx * src[y0, x1, ch])
+                                  + ly * ((1 - lx) * src[y1, x0, ch] + lx * src[y1, x1, ch]))
+
+
+pyramid_total, pyramid_total_par = _variants(pyramid_total)
