@@ -13,26 +13,20 @@ are out of view or turned away does not, whatever the robot looks at straight ah
 
     .venv/bin/python scripts/ap_standoff.py room 1 safety-only --set risk_inflation=false
 """
-import argparse
 import math
 
 import numpy as np
 
-from semsafe_ros.cli.experiment import parse_overrides
 from semsafe_ros.experiments import active_perception as ap
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('kind')
-    p.add_argument('seed', type=int)
-    p.add_argument('method', choices=ap.METHODS)
-    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    p = ap.trial_parser(__doc__.split('\n')[0])
     p.add_argument('--h', type=float, default=0.02)
     p.add_argument('--every', type=int, default=20)
     p.add_argument('--top', type=int, default=4)
     a = p.parse_args()
-    s = ap.Settings(**parse_overrides(ap.Settings, a.set))
+    s = ap.trial_settings(a)
     from semsafe_ros.perception.caap import normalised_uncertainty
     intr = ap.camera_intrinsics(s)
     hfov = 2 * math.atan2(s.width / 2, intr.fx)

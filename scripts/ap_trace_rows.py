@@ -10,40 +10,27 @@ along the heading (d h_p / d forward, its coefficient of v in the unicycle's row
 
     .venv/bin/python scripts/ap_trace_rows.py room 2 ours --set info_noise_scale=30
 """
-import argparse
 import math
 
 import numpy as np
 
-from semsafe_ros.cli.experiment import parse_overrides
 from semsafe_ros.experiments import active_perception as ap
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('kind')
-    p.add_argument('seed', type=int)
-    p.add_argument('method', choices=ap.METHODS)
-    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
-    a = p.parse_args()
-    s = ap.Settings(**parse_overrides(ap.Settings, a.set))
+    a = ap.trial_parser(__doc__.split('\n')[0]).parse_args()
+    s = ap.trial_settings(a)
     rec = []
-    step = ap.step_with_row
 
-    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
+    def record(x, u_ref, bv, row, r, sent):
         fwd = yaw = h_p = math.nan
         if sent is not None:
             g = np.asarray(sent[1], float)
             fwd = float(g[:2] @ [math.cos(x[2]), math.sin(x[2])])
             yaw, h_p = float(g[3]), float(sent[0])
         rec.append((set(r.active), fwd, yaw, h_p))
-        return r, sent
-    ap.step_with_row = recording
-    try:
+    with ap.recorded_steps(record):
         tr = ap.run_trial(s, a.kind, a.seed, a.method)
-    finally:
-        ap.step_with_row = step
     slow = tr.u[:, 0] < tr.u_ref[:, 0] - 0.05
     print(f'{a.kind} {a.seed} {a.method} {" ".join(a.set)}: goal time {tr.goal_time:.1f} s, '
           f'{len(tr.h_s)} steps, slowed {slow.mean():.2f}')

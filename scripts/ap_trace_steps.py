@@ -12,31 +12,23 @@ perception row is active (the row holding the heading against pure pursuit's tur
     .venv/bin/python scripts/ap_trace_steps.py room 2 ours --set risk_inflation=false \
         --set ours_position_gradient=false --every 5
 """
-import argparse
 import math
 
 import numpy as np
 
-from semsafe_ros.cli.experiment import parse_overrides
 from semsafe_ros.experiments import active_perception as ap
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('kind')
-    p.add_argument('seed', type=int)
-    p.add_argument('method', choices=ap.METHODS)
-    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    p = ap.trial_parser(__doc__.split('\n')[0])
     p.add_argument('--every', type=int, default=5)
     p.add_argument('--from', dest='t0', type=float, default=math.inf)
     p.add_argument('--to', dest='t1', type=float, default=-math.inf)
     a = p.parse_args()
-    s = ap.Settings(**parse_overrides(ap.Settings, a.set))
+    s = ap.trial_settings(a)
     rec = []
-    step = ap.step_with_row
 
-    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
+    def record(x, u_ref, bv, row, r, sent):
         c, sn = math.cos(x[2]), math.sin(x[2])
         g = np.asarray(bv.grad, float)
         hp = dyaw = math.nan
@@ -46,12 +38,8 @@ def main():
                         h_s=float(bv.bound_low), ge=float(g[0] * c + g[1] * sn), hp=hp,
                         dyaw=dyaw, delta=float(r.delta), active=set(r.active),
                         held=row is not None and sent is None))
-        return r, sent
-    ap.step_with_row = recording
-    try:
+    with ap.recorded_steps(record):
         tr = ap.run_trial(s, a.kind, a.seed, a.method)
-    finally:
-        ap.step_with_row = step
     print(f'{a.kind} {a.seed} {a.method} {" ".join(a.set)}: goal time {tr.goal_time:.1f} s, '
           f'{len(rec)} steps, reached {tr.reached}')
     print('   t     x     y    yaw | v_ref w_ref |    v     w |   h_s  dh_s/df |    h_p  dh_p/dyaw'

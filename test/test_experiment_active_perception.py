@@ -397,3 +397,23 @@ def test_runs_without_any_row_are_left_out_of_the_mean_h_p_median():
     assert math.isnan(trials[1].summary['mean_h_p'])
     _, _, notes = ap.tables(ap.Settings(kinds=('room',), seeds=3, methods=('ours',)), trials)
     assert 'median mean h_p 0.2 (met, 1 of 3 runs without any row left out)' in notes
+
+
+def test_recorded_steps_sees_every_step_and_restores_the_step():
+    # the trace scripts' hook: one record per control step of run_trial, the step restored
+    # afterwards (also when the trial raises)
+    a = ap.trial_parser('t').parse_args(['room', '0', 'ours', '--set', 'steps=6'])
+    s = ap.trial_settings(a)
+    assert s.steps == 6 and (a.kind, a.seed, a.method) == ('room', 0, 'ours')
+    step, rec = ap.step_with_row, []
+    with ap.recorded_steps(lambda x, u_ref, bv, row, r, sent: rec.append((np.array(x), r.u))):
+        tr = ap.run_trial(s, a.kind, a.seed, a.method)
+    assert ap.step_with_row is step
+    assert len(rec) == len(tr.h_s) == 6
+    np.testing.assert_allclose([u for _, u in rec], tr.u)
+    with pytest.raises(RuntimeError):
+        with ap.recorded_steps(lambda *args: None):
+            raise RuntimeError('trial failed')
+    assert ap.step_with_row is step
+    with pytest.raises(SystemExit):
+        ap.trial_parser('t').parse_args(['room', '0', 'nobody'])

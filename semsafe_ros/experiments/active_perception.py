@@ -62,8 +62,10 @@ slack (red).
 """
 from __future__ import annotations
 
+import argparse
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import List, Optional, Sequence
 
@@ -583,6 +585,43 @@ def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool, keep_turn: boo
             and (r.u[1] - r0.u[1]) * math.copysign(1.0, r0.u[1]) < -1e-6:
         return r0, None
     return r, (row if row is not None and r.h_p is not None else None)
+
+
+@contextmanager
+def recorded_steps(record):
+    """Within the block every control step of :func:`run_trial` also calls
+    ``record(x, u_ref, bv, row, result, sent)`` (the state, the nominal, the barrier value, the
+    perception row offered, the QP result and the row it was given): what the trace scripts
+    print. Not thread-safe (it swaps the module's :func:`step_with_row`)."""
+    global step_with_row
+    step = step_with_row
+
+    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
+        record(x, u_ref, bv, row, r, sent)
+        return r, sent
+    step_with_row = recording
+    try:
+        yield
+    finally:
+        step_with_row = step
+
+
+def trial_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments of a one-trial diagnostic script (scripts/ap_*.py): scene kind, seed,
+    method and ``--set KEY=VALUE`` overrides of :class:`Settings` (:func:`trial_settings`)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument('kind')
+    p.add_argument('seed', type=int)
+    p.add_argument('method', choices=METHODS)
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    return p
+
+
+def trial_settings(args) -> Settings:
+    """The :class:`Settings` of a :func:`trial_parser` command line."""
+    from semsafe_ros.cli.experiment import parse_overrides
+    return Settings(**parse_overrides(Settings, args.set))
 
 
 def uncertain_ahead(x, path, gmap, sigma, s: Settings) -> bool:
