@@ -698,12 +698,13 @@ class FootprintModel:
             if not front.size or not needed.any():
                 return zero()
             tt = torch.from_numpy
+            shown = ids[front]                              # the masked rows in front
             buf = self.buffer(tt(R0), tt(t0), camera, near, far, background,
                               depth_range=(float(z.min()), float(z.max())), needed=tt(needed))
             Kf = self._occlusion_factors(buf, tt(z), tt(level),
                                          (tt(rows).T, tt(alpha).T, tt(q).T),
-                                         tt(a), tt(det), tt(X[ids[front], 9]),
-                                         tt(X[ids[front], 10:13]), noise)
+                                         tt(a), tt(det), tt(X[shown, 9]), tt(X[shown, 10:13]),
+                                         noise)
             Kg, Kd = np.zeros(len(ids)), np.zeros(len(ids))
             Kg[front] = Kf[0].double().numpy()
             Kd[front] = Kf[1].double().numpy()

@@ -137,6 +137,26 @@ def project_keep(X, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, near_px, 
     return keep, out, lev
 
 
+@njit(cache=True, nogil=True)
+def _by_bin(bins, level, nb, small):
+    """(start (nb + 1,), order): the small splats (``level`` 0; else the larger ones) sorted
+    by depth bin, each bin in splat order (a stable counting sort); bin j's are
+    ``order[start[j]:start[j + 1]]``."""
+    start = np.zeros(nb + 1, dtype=np.int64)
+    for g in range(bins.shape[0]):
+        if (level[g] == 0) == small:
+            start[bins[g] + 1] += 1
+    for j in range(nb):
+        start[j + 1] += start[j]
+    order = np.empty(start[nb], dtype=np.int64)
+    fill = start[:nb].copy()
+    for g in range(bins.shape[0]):
+        if (level[g] == 0) == small:
+            order[fill[bins[g]]] = g
+            fill[bins[g]] += 1
+    return start, order
+
+
 def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H, nch=1,
                   hidden_tau=np.inf):
     """Adds the point samples of the small splats (``level`` 0; the rows ``X[kk]`` of the
@@ -186,20 +206,8 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
         while q < nch:
             lim[q] = H + 2
             q += 1
-    # the small splats in bin order, each bin in splat order (a stable counting sort)
-    start = np.zeros(nb + 1, dtype=np.int64)
-    for g in range(n):
-        if level[g] == 0:
-            start[bins[g] + 1] += 1
-    for j in range(nb):
-        start[j + 1] += start[j]
-    m = start[nb]
-    order = np.empty(m, dtype=np.int64)
-    fill = start[:nb].copy()
-    for g in range(n):
-        if level[g] == 0:
-            order[fill[bins[g]]] = g
-            fill[bins[g]] += 1
+    start, order = _by_bin(bins, level, nb, True)
+    m = order.shape[0]
     # what the samples need of each, in that order (read in sequence, not gathered per band)
     S = np.empty((m, 11))
     for j in prange(m):
@@ -610,9 +618,9 @@ def _row6_times(A, i, j0, m6):
 def masked_prep(X, ids, R, t, rot6, fx, fy, cx, cy, W, H, near, far, blur, point_sigma,
                 levels):
     """The no-gradient part of ``FootprintModel._terms`` for the masked Gaussians, the rows
-    ``ids`` of the packed map ``X`` (mean, covariance (6), opacity, colour): which are in front (near < z < far,
-    opacity >= 1/255), and for those, in order, their depth, 2D covariance (a, det), pyramid
-    level and 3 x 3 samples as ``_samples(..., _sample_step(...), with_q=True)``, one row per
+    ``ids`` of the packed map ``X`` (mean, covariance (6), opacity, colour): which are in
+    front (near < z < far, opacity >= 1/255), and for those, in order, their depth, 2D
+    covariance (a, det), pyramid level and 3 x 3 samples as ``_samples(..., _sample_step(...), with_q=True)``, one row per
     Gaussian (flat pixel (n, 9), alpha (n, 9), Mahalanobis q (n, 9): the transposes of the
     torch code's (9, n), so that the occlusion factors read each Gaussian's samples in one
     run); and the (H * W,) pixels the samples read.
@@ -951,24 +959,11 @@ def pyramid_total(point, u, v, a, b, c, iz, level, X, kk, bins, B, npix, cols, W
         total[r, 1] = 2.0 * point[r, 0]
         for ch in range(5):
             total[r, 2 + ch] = point[r, 1 + ch]
-    n = u.shape[0]
     if levels <= 1:
         return total
-    # the big splats by bin, in splat order (a stable counting sort)
-    start = np.zeros(B + 1, dtype=np.int64)
-    for g in range(n):
-        if level[g] > 0:
-            start[bins[g] + 1] += 1
-    if start.sum() == 0:
+    start, order = _by_bin(bins, level, B, False)
+    if order.shape[0] == 0:
         return total
-    for j in range(B):
-        start[j + 1] += start[j]
-    order = np.empty(start[B], dtype=np.int64)
-    fill = start[:B].copy()
-    for g in range(n):
-        if level[g] > 0:
-            order[fill[bins[g]]] = g
-            fill[bins[g]] += 1
     for bb in prange(B):
         if start[bb] == start[bb + 1]:
             continue
