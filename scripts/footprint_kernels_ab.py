@@ -71,6 +71,12 @@ def main():
         footprint._run = run
     print(f'{name}: {v.masked} masked, {v.rendered} rendered, {w}x{h}, {args.threads} '
           f'thread(s); kernels: {", ".join(recorded)}')
+    # the occlusion factors' samples behind more than hidden_tau of T^2's optical depth
+    vol, _, compact, lz0, scale, B, npix, zi, _, rows, alpha = recorded['occlusion_factors'][:11]
+    b = np.clip(np.floor((np.log(zi) - lz0) * scale), 0, B - 1).astype(np.int64)
+    lam2 = vol[np.maximum(compact[rows], 0) + (b * npix)[:, None], 0][alpha > 0]
+    print(f'  occlusion-factor samples with lam2 > {fm.params.hidden_tau:g}: '
+          f'{np.mean(lam2 > fm.params.hidden_tau):.0%} of {lam2.size}')
     suffix = '_par' if args.threads > 1 else ''
     for kernel, a in recorded.items():
         a = [args.threads if x is footprint._THREADS else x for x in a]

@@ -174,7 +174,7 @@ def point_scatter(out, u, v, a, b, c, iz, level, X, kk, bins, colpad, npix, W, H
     e^(4.6 - hidden_tau) (4.6 = -log(1 - ALPHA_MAX), its own optical depth at most; 3e-18 at
     the default of ``FootprintParams.hidden_tau``), and one in it or in the bin before has
     lam2 > hidden_tau (skipped by the occlusion factors); docs/perception.md, "Hidden
-    samples". On the plant 41 % of the samples in view. With ``hidden_tau`` inf every
+    samples". On the plant many of the samples in view. With ``hidden_tau`` inf every
     sample is added.
 
     Parallel without races: each of ``nch`` threads owns a band of image rows (balanced by
@@ -418,7 +418,8 @@ def erf(x):
         d = ax - j / _ERF_H
         T = _ERF_TABLE
         d2 = d * d
-        # Estrin's scheme: a shorter dependency chain than Horner's (K 0.95x)
+        # Estrin's scheme: a shorter dependency chain than Horner's (K 0.95x against
+        # 372fb12's Horner, scripts/footprint_kernels_ab.py)
         r = (((T[j, 0] + T[j, 1] * d) + (T[j, 2] + T[j, 3] * d) * d2)
              + ((T[j, 4] + T[j, 5] * d) + (T[j, 6] + T[j, 7] * d) * d2) * (d2 * d2))
     elif ax >= _ERF_END:
@@ -457,8 +458,8 @@ def occlusion_factors(vol, pix, compact, lz0, scale, B, npix, zi, level, rows, a
     Gaussian (n, 9) (samples with alpha 0 carry no weight and are skipped). A sample behind
     more than ``hidden_tau`` of T^2's optical depth (lam2) keeps its weight but adds nothing:
     its T^2 <= e^-lam2 (e^-45 = 3e-20 at the default of ``FootprintParams.hidden_tau``); on
-    the plant 47 % of the samples, and the costly part of each (erf, exp, log1p). Parallel
-    over the Gaussians."""
+    the plant 48 % of the samples (scripts/footprint_kernels_ab.py prints it), and the
+    costly part of each (erf, exp, log1p). Parallel over the Gaussians."""
     n = zi.shape[0]
     K_grad = np.zeros(n)
     K_dir = np.zeros(n)
