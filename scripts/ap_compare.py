@@ -6,9 +6,12 @@ Reads ``results.json`` of one or more run folders (a later folder's trial replac
 earlier one's for the same scene and method, so an ours-only run can be set against another
 run's baselines) and prints per scene: each method's goal time, ours / safety-only and
 ours / CAAP, and safety-only's headroom: its path length / v_des (the time the same path
-takes at the cruise speed, which no method can beat on that path) over its goal time. The
-last line gives the medians: a method on safety-only's path can at best reach the median
-headroom ratio; the issue's target (ours <= 0.7 x safety-only) needs a headroom <= 0.7.
+takes at the cruise speed, which no method can beat on that path) over its goal time, and,
+where the run has the known-map reference, known-map / safety-only: the robot that needs no
+information, the bound of what perception can buy. The last line gives the medians: a
+method on safety-only's path can at best reach the median headroom ratio, and no perception
+method the median known-map ratio; the issue's target (ours <= 0.7 x safety-only) needs
+both <= 0.7.
 
     .venv/bin/python scripts/ap_compare.py runs/experiments/active-perception-norisk-yaw-yield
 """
@@ -39,13 +42,14 @@ def rows(by, v_des):
     scenes = sorted({(k, s) for k, s, _ in by}, key=lambda ks: (ks[0], ks[1]))
     out = []
     for k, s in scenes:
-        g = {m: by[(k, s, m)]['goal_time'] for m in ('ours', 'caap', 'safety-only')
+        g = {m: by[(k, s, m)]['goal_time'] for m in ('ours', 'caap', 'safety-only', 'known-map')
              if (k, s, m) in by}
         so = by.get((k, s, 'safety-only'))
         head = (so['path_length'] / v_des / so['goal_time'] if so and so['reached']
                 else math.nan)
         out.append((k, s, g, ratio(g.get('ours', math.nan), g.get('safety-only', math.nan)),
-                    ratio(g.get('ours', math.nan), g.get('caap', math.nan)), head))
+                    ratio(g.get('ours', math.nan), g.get('caap', math.nan)), head,
+                    ratio(g.get('known-map', math.nan), g.get('safety-only', math.nan))))
     return out
 
 
@@ -60,16 +64,17 @@ def main():
     a = p.parse_args()
     by, v_des = load(a.folders)
     fmt = lambda v: '   X' if not math.isfinite(v) else f'{v:5.1f}'   # noqa: E731
-    print('scene        ours  caap  s-o | ours/s-o ours/caap | s-o headroom')
+    print('scene        ours  caap  s-o known | ours/s-o ours/caap | s-o headroom known/s-o')
     rs = rows(by, v_des)
-    for k, s, g, r_so, r_c, head in rs:
+    for k, s, g, r_so, r_c, head, r_km in rs:
         print(f'{k:8s} {s} {fmt(g.get("ours", math.nan))} {fmt(g.get("caap", math.nan))} '
-              f'{fmt(g.get("safety-only", math.nan))} |    {r_so:5.2f}     {r_c:5.2f} |  '
-              f'{head:5.2f}')
-    (mso, nso), (mc, nc), (mh, nh) = (median([r[i] for r in rs]) for i in (3, 4, 5))
+              f'{fmt(g.get("safety-only", math.nan))} {fmt(g.get("known-map", math.nan))} |'
+              f'    {r_so:5.2f}     {r_c:5.2f} |  {head:5.2f}      {r_km:5.2f}')
+    (mso, nso), (mc, nc), (mh, nh), (mk, nk) = (median([r[i] for r in rs]) for i in (3, 4, 5, 6))
     low = min((r[5] for r in rs if math.isfinite(r[5])), default=math.nan)
     print(f'medians: ours/safety-only {mso:.2f} ({nso} runs both reached), ours/CAAP {mc:.2f} '
-          f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {low:.2f})')
+          f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {low:.2f}), known-map/safety-only '
+          f'{mk:.2f} ({nk})')
 
 
 if __name__ == '__main__':

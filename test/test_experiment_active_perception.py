@@ -98,6 +98,32 @@ def test_risk_inflation_follows_the_uncertainty(room):
     assert np.array_equal(off.grid.blocked, plain)   # off: uncertainty does not widen it
 
 
+def test_plain_path_goes_where_only_uncertainty_blocks(room):
+    """Uninformed Gaussians narrowing a gap close it on the risk-aware grid, not on the plain
+    inflation: the plan detours, plain_path takes the gap, and the risk grid is left as it was."""
+    from semsafe_ros.control.planner import ReplanningPlanner
+    from semsafe_ros.map import GaussianMap
+
+    def path_length(p):
+        return float(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).sum())
+    s = ap.Settings()
+    maps = ap._Maps(s, (room.bounds[0], room.bounds[1]))
+    ys = np.r_[np.arange(0.6, 2.01, 0.05), np.arange(3.2, 4.6, 0.05)]    # a 1.2 m gap at y 2.6
+    mu = np.column_stack([np.full(len(ys), 3.0), ys, np.full(len(ys), 0.5)])
+    g = GaussianMap.from_covariances(mu, np.broadcast_to(1e-6 * np.eye(3), (len(ys), 3, 3)),
+                                     opacity=np.full(len(ys), 0.9))
+    g.info = np.zeros((len(ys), 3, 3))
+    maps.update(g)
+    planner = ReplanningPlanner(maps.grid)
+    start, goal = np.array([1.5, 2.6]), np.array([4.5, 2.6])
+    plan = planner.update(start, goal)
+    blocked_before = maps.grid.blocked.copy()
+    plain = ap.plain_path(planner, start, goal)
+    assert np.array_equal(maps.grid.blocked, blocked_before) and not maps.grid.relaxed
+    assert plain is not None and path_length(plain) < 3.2
+    assert plan is None or path_length(plan) > path_length(plain) + 0.5
+
+
 def test_path_ahead_is_cut_at_the_horizon():
     path = np.column_stack([np.linspace(0, 10, 101), np.zeros(101), np.zeros(101)])
     ahead = ap._path_ahead(path, np.array([2.02, 0.1]), 3.0, 0.25)
@@ -139,6 +165,27 @@ def test_table_medians_and_targets():
     assert 'did not reach' in ap._target('x', 12.0, math.inf, 0.1)
     assert 'not comparable' in ap._target('x', math.inf, math.inf, 0.1)
     assert 'median mean h_p 0.1 (met)' in notes
+    assert '30% target is out of reach' in ap._known_map_bound(18.0, 20.0)
+    assert 'more than 50% faster' in ap._known_map_bound(10.0, 20.0)
+    assert 'not comparable' in ap._known_map_bound(math.inf, 20.0)
+    assert 'per run 0.90, 0.80-1.00 over 3' in ap._known_map_bound(18.0, 20.0, [0.8, 0.9, 1.0])
+    km = [_trial('room', 0, 'known-map', 9.0), _trial('room', 1, 'known-map', 12.0)]
+    assert ap._paired_ratios(trials + km, 'known-map', 'safety-only') == [9.0 / 20, 12.0 / 16]
+
+
+def test_known_map_starts_from_the_whole_splat_at_known_std(room):
+    from semsafe_ros.map import PositionUncertainty
+    from semsafe_ros.safety.avar import max_std, sym6
+    s = ap.Settings()
+    known, dropped = ap.start_map(room, s, ap.KNOWN_MAP, 0)
+    partial, _ = ap.start_map(room, s, 'safety-only', 0)
+    assert dropped == [] and len(known) > 3 * len(partial)
+    std = max_std(sym6(known.position_covariance(PositionUncertainty(reg=s.reg))))
+    assert np.allclose(std, s.known_std, rtol=1e-6)
+    std_p = max_std(sym6(partial.position_covariance(PositionUncertainty(reg=s.reg))))
+    assert np.allclose(std_p, s.prior_std, rtol=1e-6)
+    with pytest.raises(ValueError):
+        ap.Settings(known_std=0.3)        # not below the prior's std: no reference
 
 
 def test_bad_settings():
@@ -158,7 +205,7 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     out = tmp_path / 'active-perception'
     summary = ap.main(quick=True, out_dir=str(out), progress=lambda m: None, steps=45)
     res = json.loads((out / 'results.json').read_text())['results']
-    assert {r['method'] for r in res} == set(ap.METHODS)
+    assert {r['method'] for r in res} == set(ap.METHODS) | {ap.KNOWN_MAP}
     for r in res:
         assert not r['collided']
         assert r['qp_failures'] <= 0.05 * r['steps']    # braking fallbacks stay rare
@@ -172,6 +219,9 @@ def test_quick_experiment_runs_all_methods(tmp_path):
     assert np.isfinite(by['ours']['mean_h_p'])
     assert by['ours']['perception_periods'] > 0 and 0 < by['ours']['row_share'] <= 1
     assert by['caap']['perception_rows'] > 0
+    assert by['known-map']['perception_rows'] == 0 and by['known-map']['path_length'] > 1.0
+    # the reference starts certain; safety-only's neighbourhood is the prior's std for a while
+    assert by['known-map']['mean_sigma_near'] < 0.2 < by['safety-only']['mean_sigma_near']
     table = (out / 'table.md').read_text()
     assert 'goal time [s]' in table and 'caap' in table and 'Targets' in table
     for fig in summary['figures']:

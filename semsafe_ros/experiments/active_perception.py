@@ -53,6 +53,12 @@ CAAP holds n and sends ``CaapValue.row_at(pose)``, h_p at the current heading):
   ``h_p = <heading, n> - cos 45 deg`` with ``n`` the ascent direction of the
   expected-information field;
 - ``safety-only``: no perception row.
+- ``known-map`` (reference, not a competitor): safety-only on the whole ground-truth splat
+  known from the start to ``known_std`` (1 cm) and not mapped on (fusing frames would add
+  Gaussians with a view's uncertainty to a map that has none), the same controller. It
+  bounds what any perception method can buy: information can at best take safety-only to
+  the time of the robot that needs none, so ``known-map / safety-only`` is the lowest goal
+  time ratio an active-perception method can reach in that scene and setting.
 
 Ground truth (collisions, clearance) comes from the scene's meshes,
 independent of the map. Reported per scene kind (median over seeds): goal
@@ -74,7 +80,9 @@ import numpy as np
 from .common import Output, markdown_table, pyplot
 
 NAME = 'active-perception'
-METHODS = ('ours', 'caap', 'safety-only')
+METHODS = ('ours', 'caap', 'safety-only')     # the compared methods
+KNOWN_MAP = 'known-map'                       # the reference: the map known from the start
+PERCEIVING = ('ours', 'caap')
 OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's obstacles
 
 
@@ -82,7 +90,7 @@ OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's o
 class Settings:
     kinds: Sequence[str] = ('room', 'corridor', 'office')
     seeds: int = 5                   # scenes per kind: seed .. seed + seeds - 1
-    methods: Sequence[str] = METHODS
+    methods: Sequence[str] = METHODS + (KNOWN_MAP,)
     steps: int = 1200                # time limit steps * dt
     dt: float = 0.1
     v_des: float = 0.5               # pure-pursuit cruise speed = the unicycle's v_max
@@ -116,6 +124,10 @@ class Settings:
     voxel_size: float = 0.05
     max_range: float = 4.0
     hfov_deg: float = 0.0            # horizontal FOV [deg]; 0: fx = 131.25 px at 160 px (62.7 deg)
+    # [deg] camera pitch, down positive (sim CameraMount.pitch; the perception utility's mount
+    # is the simulator's, CAAP's field is planar and ignores it). 0: level, its 24.6 deg
+    # vertical half-FOV misses obstacles below ~0.9 m from the 0.55 m high camera.
+    camera_pitch_deg: float = 0.0
     # Pixel noise of the information model (the mapper's H_i and the perception utility's
     # predicted H alike) is SensorNoise() with every sigma times this: k treats a view's
     # pixels as correlated in blocks of about k x k (one view carries 1/k^2 the information
@@ -193,6 +205,11 @@ class Settings:
     # perception row while h_s is below this [m] (the ROS controller node's default is
     # 0.15); -inf: always a row (the runs before this setting).
     perception_min_h_s: float = -math.inf
+    # Ours: the path the trajectory mask follows. 'plan': the A* path the robot follows (on
+    # the risk-aware grid); 'plain': the A* path on the plain inflation, the way the robot
+    # would go were the map certain (the paper's A* is on geometry): its uncertain Gaussians
+    # are those whose observation opens that way.
+    ours_mask_path: str = 'plan'
     # Ours: the row may not hold back a turn the task asks for. Where the step's answer
     # without the row turns (|omega| > 0.05 rad/s) and the row's answer turns less in that
     # direction, the answer without the row is sent (step_with_row). Off by default (tried:
@@ -200,15 +217,20 @@ class Settings:
     ours_keep_turn: bool = False
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
+    gamma_s: float = 1.0             # RowGains.gamma_s, the unicycle safety row: (g.e) v >= -gamma_s h_s
+    # [m] position std of every Gaussian of the known-map reference (its prior carries the
+    # information 1/known_std^2 - reg on top of the regulariser)
+    known_std: float = 0.01
     seed: int = 0
     workers: int = 1
     cli: str = ''
 
     def __post_init__(self):
         from semsafe_ros.sim.scenes import KINDS
-        bad = [m for m in self.methods if m not in METHODS]
+        bad = [m for m in self.methods if m not in METHODS + (KNOWN_MAP,)]
         if bad:
-            raise ValueError(f'{NAME}: unknown methods {bad}; choose from {", ".join(METHODS)}')
+            raise ValueError(f'{NAME}: unknown methods {bad}; choose from '
+                             f'{", ".join(METHODS + (KNOWN_MAP,))}')
         bad = [k for k in self.kinds if k not in KINDS]
         if bad or not self.kinds:
             raise ValueError(f'{NAME}: unknown scene kinds {bad or "(none)"}; choose from '
@@ -216,7 +238,10 @@ class Settings:
         if not (self.steps > 0 and self.dt > 0 and self.seeds > 0 and self.camera_every >= 1
                 and self.perception_every >= 1 and 0 < self.prior_fraction <= 1
                 and self.prior_std > 0 and 0 <= self.unknown_fraction <= 1 and self.horizon > 0
-                and self.info_noise_scale > 0 and 0 <= self.hfov_deg < 180):
+                and self.info_noise_scale > 0 and 0 <= self.hfov_deg < 180
+                and -90 < self.camera_pitch_deg < 90 and self.gamma_s > 0
+                and 0 < self.known_std < self.prior_std
+                and self.ours_mask_path in ('plan', 'plain')):
             raise ValueError(f'{NAME}: invalid settings {self}')
 
     @classmethod
@@ -256,6 +281,19 @@ def partial_prior(scene, fraction: float, unknown_fraction: float, seed: int):
     prior.info = np.zeros((len(prior), 3, 3))
     prior.invalidate()
     return prior, [o.label for o in drop]
+
+
+def start_map(scene, s: Settings, method: str, seed: int):
+    """(map, labels left out) a trial of ``method`` starts from: the partial prior, or for the
+    known-map reference the whole splat (floor removed) with every Gaussian's position std
+    ``s.known_std`` (its information ``1/known_std^2 - reg`` on top of the regulariser)."""
+    if method != KNOWN_MAP:
+        return partial_prior(scene, s.prior_fraction, s.unknown_fraction, seed)
+    prior, dropped = partial_prior(scene, 1.0, 0.0, seed)
+    prior.info = np.broadcast_to((1.0 / s.known_std ** 2 - s.reg) * np.eye(3),
+                                 (len(prior), 3, 3)).copy()
+    prior.invalidate()
+    return prior, dropped
 
 
 def obstacles(gmap):
@@ -396,6 +434,18 @@ def uncertainty_clearance(gmap, bp) -> np.ndarray:
     return c_epsilon(bp.epsilon) * max_std(sym6(gmap.position_covariance(bp.uncertainty)))
 
 
+def plain_path(planner, xy, goal_xy) -> Optional[np.ndarray]:
+    """The A* path from xy to the goal on ``planner``'s grid with the plain inflation (the
+    risk-aware radii off: the way the robot would go were the map certain), or None."""
+    grid = planner.grid
+    relaxed, grid.relaxed = grid.relaxed, True
+    try:
+        r = planner.astar.plan(xy, goal_xy)
+    finally:
+        grid.relaxed = relaxed
+    return r.poses if r.ok else None
+
+
 def _path_ahead(path: Optional[np.ndarray], xy, horizon: float, z: float) -> Optional[np.ndarray]:
     """The next ``horizon`` metres of the path from its point closest to xy, as (K, 3) at z."""
     if path is None or len(path) == 0:
@@ -425,14 +475,14 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     from semsafe_ros.sim.sensors import CameraMount, DepthNoise
     from semsafe_ros.sim.world import WorldConfig, build_world
 
-    if method not in METHODS:
+    if method not in METHODS + (KNOWN_MAP,):
         raise ValueError(f'{NAME}: unknown method {method!r}')
     torch.set_num_threads(1)
     t_wall = time.perf_counter()
     scene = make_scene(kind, seed)
-    prior, dropped = partial_prior(scene, s.prior_fraction, s.unknown_fraction, seed)
+    prior, dropped = start_map(scene, s, method, seed)
     intr = camera_intrinsics(s)
-    mount = CameraMount()
+    mount = CameraMount(pitch=math.radians(s.camera_pitch_deg))
     cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=seed,
                       noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
                                        max_range=s.max_range))
@@ -452,7 +502,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                           pursuit=PurePursuit(lookahead=s.lookahead, v_des=s.v_des,
                                               goal_tolerance=0.5 * s.goal_tolerance))
     ctrl = CbfQpController(dyn, QpParams(dt=s.dt, lambda_delta=s.lambda_delta,
-                                         gains=RowGains(gamma_p=s.gamma_p),
+                                         gains=RowGains(gamma_s=s.gamma_s, gamma_p=s.gamma_p),
                                          perception_min_h_s=s.perception_min_h_s))
     # The perception camera is the simulator's: same intrinsics, same mount on the base.
     p_mount = PerceptionMount(matrix=mount.T_base_camera())
@@ -469,7 +519,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
         if method == 'caap':   # the value: its row_at(pose) is sent each step until the next
             fld = CaapField.from_map(maps.gmap, maps.unc, caap_params, camera_offset=cam_offset)
             return fld.evaluate(pose)
-        path = _path_ahead(nominal.path, x[:2], s.horizon, s.height)
+        mask_path = (plain_path(nominal.planner, x[:2], goal[:2])
+                     if s.ours_mask_path == 'plain' else nominal.path)
+        path = _path_ahead(mask_path, x[:2], s.horizon, s.height)
         if path is None or len(maps.gmap) == 0:
             return None
         # Only what the camera can reach is handed to the renderer (the map is rebuilt
@@ -497,7 +549,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     for k in range(s.steps):
         x = world.x
         pose = world.pose()
-        if k % s.camera_every == 0:
+        if k % s.camera_every == 0 and method != KNOWN_MAP:   # the reference has nothing to learn
             tm = time.perf_counter()
             fr = world.observe()
             fusion.integrate(fr.rgb, fr.depth, cam, fr.T_world_camera)
@@ -506,7 +558,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
             MMS.append(1e3 * (time.perf_counter() - tm))
         u_ref = nominal(x)
         bv = maps.barrier.evaluate(dyn.position(x))
-        if method != 'safety-only' and k % s.perception_every == 0:
+        if method in PERCEIVING and k % s.perception_every == 0:
             tp = time.perf_counter()
             try:
                 row = (perceive(x, pose)
@@ -613,7 +665,7 @@ def trial_parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument('kind')
     p.add_argument('seed', type=int)
-    p.add_argument('method', choices=METHODS)
+    p.add_argument('method', choices=METHODS + (KNOWN_MAP,))
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
     return p
 
@@ -760,11 +812,11 @@ def tables(s: Settings, trials: List[Trial]):
                  'mean_h_s': _median([r['mean_h_s'] for r in tm]),
                  # over the runs with a row (a run without any has mean h_p nan)
                  'mean_h_p': _median([r['mean_h_p'] for r in tm
-                                      if np.isfinite(r['mean_h_p'])]) if m != 'safety-only'
+                                      if np.isfinite(r['mean_h_p'])]) if m in PERCEIVING
                  else math.nan,
                  'no_row_runs': sum(not np.isfinite(r['mean_h_p']) for r in tm),
                  'row_share': _median([r.get('row_share', math.nan) for r in tm])
-                 if m != 'safety-only' else math.nan,
+                 if m in PERCEIVING else math.nan,
                  'reached': sum(r['reached'] for r in tm), 'n': len(tm),
                  'collisions': sum(r['collided'] for r in tm),
                  'min_clearance': float(min(r['min_clearance'] for r in tm)),
@@ -796,7 +848,7 @@ def tables(s: Settings, trials: List[Trial]):
     lines.append('Targets (issue 8): goal time at least 30% below safety-only and at least 10% '
                  'below CAAP, mean h_p >= 0, on every scene kind:')
     lines.append('')
-    for kind, _ in groups:
+    for kind, ts in groups:
         if kind == 'all' and len(s.kinds) < 2:
             continue
         o, c, n = (agg.get((kind, m)) for m in METHODS)
@@ -811,6 +863,10 @@ def tables(s: Settings, trials: List[Trial]):
                     if o['no_row_runs'] else '')
             parts.append(f'median mean h_p {o["mean_h_p"]:.3g} ({"met" if ok else "not met"}'
                          f'{none})')
+        km = agg.get((kind, KNOWN_MAP))
+        if km and n:
+            parts.append(_known_map_bound(km['goal_time'], n['goal_time'],
+                                          _paired_ratios(ts, KNOWN_MAP, 'safety-only')))
         if parts:
             lines.append(f'- {kind}: ' + '; '.join(parts))
     lines += ['', 'Per run (the runs behind the medians):', '']
@@ -833,7 +889,7 @@ def paired_report(results) -> str:
         results = json.loads((pathlib.Path(results) / 'results.json').read_text())['results']
     by = {(r['kind'], r['seed'], r['method']): r for r in results}
     lines = []
-    for m in METHODS:
+    for m in METHODS + (KNOWN_MAP,):
         rs = [r for k, r in by.items() if k[2] == m]
         if not rs:
             continue
@@ -841,7 +897,7 @@ def paired_report(results) -> str:
                 f'{_median([r["mean_speed"] for r in rs]):.3f} m/s')
         if 'slowed_fraction' in rs[0]:
             line += f', median slowed_fraction {_median([r["slowed_fraction"] for r in rs]):.3f}'
-        if m != 'safety-only':
+        if m in PERCEIVING:
             hp = [r['mean_h_p'] for r in rs if np.isfinite(r.get('mean_h_p', math.nan))]
             if hp:
                 line += f', median mean h_p {_median(hp):.3g}'
@@ -850,6 +906,7 @@ def paired_report(results) -> str:
                 line += f', median row share {_median(share):.2f}'
             line += (', median binding '
                      f'{_median([r.get("binding_fraction", math.nan) for r in rs]):.2f}')
+        if m != 'safety-only':
             both, only_m, only_s = [], 0, 0
             for (kind, seed, mm), r in by.items():
                 ref = by.get((kind, seed, 'safety-only'))
@@ -872,6 +929,28 @@ def paired_report(results) -> str:
                              f'{_median(vs):.2f} (range {min(vs):.2f}-{max(vs):.2f})')
         lines.append(line)
     return '\n'.join(lines)
+
+
+def _paired_ratios(trials, a: str, b: str) -> List[float]:
+    """Goal time of method ``a`` over ``b``'s in each scene of ``trials`` both reached."""
+    by = {(t.kind, t.seed, t.method): t for t in trials}
+    return [t.goal_time / by[(t.kind, t.seed, b)].goal_time for t in trials
+            if t.method == a and t.reached and (t.kind, t.seed, b) in by
+            and by[(t.kind, t.seed, b)].reached]
+
+
+def _known_map_bound(known, safety_only, paired=()):
+    """The targets' line for the known-map reference: the lowest ratio to safety-only's median
+    goal time that perception could buy (a method no faster than known-map in any run has a
+    median no lower than known-map's), and the per-run ratios behind it."""
+    per_run = (f'; per run {_median(paired):.2f}, {min(paired):.2f}-{max(paired):.2f} over '
+               f'{len(paired)}' if len(paired) else '')
+    if not (math.isfinite(known) and math.isfinite(safety_only)):
+        return f'known-map bound: not comparable (a median run did not reach the goal{per_run})'
+    r = known / safety_only
+    return (f'known-map bound {r:.2f} ({known:.1f} s{per_run}: with the map known no perception '
+            f'method can be more than {100 * (1 - r):.0f}% faster than safety-only in the median'
+            + ('; the 30% target is out of reach here)' if r > 0.7 else ')'))
 
 
 def _target(label, ours, other, need):
@@ -906,11 +985,12 @@ def _setup_note(s: Settings) -> str:
             'grows + pure pursuit, '
             f'composite barrier (c = {1 - s.epsilon:.2f}, margin {s.margin}, r = '
             f'{s.robot_radius} m, bound_low) + CBF-QP (piqp, lambda_delta = {s.lambda_delta}, '
-            f'gamma_s = 1, gamma_p = {s.gamma_p}). Prior: {100 * s.prior_fraction:.0f}% of the '
+            f'gamma_s = {s.gamma_s:g}, gamma_p = {s.gamma_p}). Prior: {100 * s.prior_fraction:.0f}% of the '
             f'ground-truth splat, {100 * s.unknown_fraction:.0f}% of the non-wall objects left '
             f'out, no information (std {s.prior_std} m); online mapping (voxel {s.voxel_size} m) '
             f'of a {s.width}x{s.height_px} RGB-D frame ({hfov:.1f} deg horizontal FOV, '
-            f'{s.max_range} m range) every {s.camera_every} steps, information model noise x '
+            + (f'pitched {s.camera_pitch_deg:g} deg down, ' if s.camera_pitch_deg else '')
+            + f'{s.max_range} m range) every {s.camera_every} steps, information model noise x '
             f'{s.info_noise_scale:g} (one view carries 1/{s.info_noise_scale ** 2:g} of the '
             f'independent-pixel information); perception '
             f'row every {s.perception_every} steps (ours: held between; CAAP: n held, h_p at '
