@@ -11,7 +11,8 @@ where the run has the known-map reference, known-map / safety-only: the robot th
 information, the bound of what perception can buy. The last line gives the medians: a
 method on safety-only's path can at best reach the median headroom ratio, and no perception
 method the median known-map ratio; the issue's target (ours <= 0.7 x safety-only) needs
-both <= 0.7.
+both <= 0.7. Where known-map is at least 5% faster than safety-only, "captured" is the share
+of that gap ours closes: (safety-only - ours) / (safety-only - known-map), 1 = all of it.
 
     .venv/bin/python scripts/ap_compare.py runs/experiments/active-perception-norisk-yaw-yield
 """
@@ -38,7 +39,8 @@ def ratio(a, b):
 
 
 def rows(by, v_des):
-    """(kind, seed, {method: goal time}, ours/so, ours/caap, headroom) per scene."""
+    """(kind, seed, {method: goal time}, ours/so, ours/caap, headroom, known/so, captured)
+    per scene."""
     scenes = sorted({(k, s) for k, s, _ in by}, key=lambda ks: (ks[0], ks[1]))
     out = []
     for k, s in scenes:
@@ -47,9 +49,13 @@ def rows(by, v_des):
         so = by.get((k, s, 'safety-only'))
         head = (so['path_length'] / v_des / so['goal_time'] if so and so['reached']
                 else math.nan)
+        r_km = ratio(g.get('known-map', math.nan), g.get('safety-only', math.nan))
+        gap = g.get('safety-only', math.nan) - g.get('known-map', math.nan)
+        captured = ((g['safety-only'] - g.get('ours', math.nan)) / gap
+                    if math.isfinite(gap) and r_km <= 0.95 else math.nan)
         out.append((k, s, g, ratio(g.get('ours', math.nan), g.get('safety-only', math.nan)),
-                    ratio(g.get('ours', math.nan), g.get('caap', math.nan)), head,
-                    ratio(g.get('known-map', math.nan), g.get('safety-only', math.nan))))
+                    ratio(g.get('ours', math.nan), g.get('caap', math.nan)), head, r_km,
+                    captured))
     return out
 
 
@@ -64,17 +70,21 @@ def main():
     a = p.parse_args()
     by, v_des = load(a.folders)
     fmt = lambda v: '   X' if not math.isfinite(v) else f'{v:5.1f}'   # noqa: E731
-    print('scene        ours  caap  s-o known | ours/s-o ours/caap | s-o headroom known/s-o')
+    print('scene        ours  caap  s-o known | ours/s-o ours/caap | s-o headroom known/s-o '
+          'captured')
     rs = rows(by, v_des)
-    for k, s, g, r_so, r_c, head, r_km in rs:
+    for k, s, g, r_so, r_c, head, r_km, cap in rs:
         print(f'{k:8s} {s} {fmt(g.get("ours", math.nan))} {fmt(g.get("caap", math.nan))} '
               f'{fmt(g.get("safety-only", math.nan))} {fmt(g.get("known-map", math.nan))} |'
-              f'    {r_so:5.2f}     {r_c:5.2f} |  {head:5.2f}      {r_km:5.2f}')
+              f'    {r_so:5.2f}     {r_c:5.2f} |  {head:5.2f}      {r_km:5.2f}  '
+              + ('' if math.isnan(cap) else f'{cap:6.2f}'))
     (mso, nso), (mc, nc), (mh, nh), (mk, nk) = (median([r[i] for r in rs]) for i in (3, 4, 5, 6))
     low = min((r[5] for r in rs if math.isfinite(r[5])), default=math.nan)
+    caps = [r[7] for r in rs if math.isfinite(r[7])]
     print(f'medians: ours/safety-only {mso:.2f} ({nso} runs both reached), ours/CAAP {mc:.2f} '
           f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {low:.2f}), known-map/safety-only '
-          f'{mk:.2f} ({nk})')
+          f'{mk:.2f} ({nk})' + (f'; ours captured {sum(c >= 0.5 for c in caps)} of the '
+                                f'{len(caps)} gaps >= 5% by half or more' if caps else ''))
 
 
 if __name__ == '__main__':

@@ -82,6 +82,7 @@ from .common import Output, markdown_table, pyplot
 NAME = 'active-perception'
 METHODS = ('ours', 'caap', 'safety-only')     # the compared methods
 KNOWN_MAP = 'known-map'                       # the reference: the map known from the start
+ALL_METHODS = METHODS + (KNOWN_MAP,)
 PERCEIVING = ('ours', 'caap')
 OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's obstacles
 
@@ -90,7 +91,7 @@ OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's o
 class Settings:
     kinds: Sequence[str] = ('room', 'corridor', 'office')
     seeds: int = 5                   # scenes per kind: seed .. seed + seeds - 1
-    methods: Sequence[str] = METHODS + (KNOWN_MAP,)
+    methods: Sequence[str] = ALL_METHODS
     steps: int = 1200                # time limit steps * dt
     dt: float = 0.1
     v_des: float = 0.5               # pure-pursuit cruise speed = the unicycle's v_max
@@ -217,7 +218,7 @@ class Settings:
     ours_keep_turn: bool = False
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
-    gamma_s: float = 1.0             # RowGains.gamma_s, the unicycle safety row: (g.e) v >= -gamma_s h_s
+    gamma_s: float = 1.0             # RowGains.gamma_s: the safety row (g.e) v >= -gamma_s h_s
     # [m] position std of every Gaussian of the known-map reference (its prior carries the
     # information 1/known_std^2 - reg on top of the regulariser)
     known_std: float = 0.01
@@ -227,10 +228,10 @@ class Settings:
 
     def __post_init__(self):
         from semsafe_ros.sim.scenes import KINDS
-        bad = [m for m in self.methods if m not in METHODS + (KNOWN_MAP,)]
+        bad = [m for m in self.methods if m not in ALL_METHODS]
         if bad:
             raise ValueError(f'{NAME}: unknown methods {bad}; choose from '
-                             f'{", ".join(METHODS + (KNOWN_MAP,))}')
+                             f'{", ".join(ALL_METHODS)}')
         bad = [k for k in self.kinds if k not in KINDS]
         if bad or not self.kinds:
             raise ValueError(f'{NAME}: unknown scene kinds {bad or "(none)"}; choose from '
@@ -475,7 +476,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     from semsafe_ros.sim.sensors import CameraMount, DepthNoise
     from semsafe_ros.sim.world import WorldConfig, build_world
 
-    if method not in METHODS + (KNOWN_MAP,):
+    if method not in ALL_METHODS:
         raise ValueError(f'{NAME}: unknown method {method!r}')
     torch.set_num_threads(1)
     t_wall = time.perf_counter()
@@ -665,7 +666,7 @@ def trial_parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument('kind')
     p.add_argument('seed', type=int)
-    p.add_argument('method', choices=METHODS + (KNOWN_MAP,))
+    p.add_argument('method', choices=ALL_METHODS)
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
     return p
 
@@ -889,7 +890,7 @@ def paired_report(results) -> str:
         results = json.loads((pathlib.Path(results) / 'results.json').read_text())['results']
     by = {(r['kind'], r['seed'], r['method']): r for r in results}
     lines = []
-    for m in METHODS + (KNOWN_MAP,):
+    for m in ALL_METHODS:
         rs = [r for k, r in by.items() if k[2] == m]
         if not rs:
             continue
@@ -985,7 +986,8 @@ def _setup_note(s: Settings) -> str:
             'grows + pure pursuit, '
             f'composite barrier (c = {1 - s.epsilon:.2f}, margin {s.margin}, r = '
             f'{s.robot_radius} m, bound_low) + CBF-QP (piqp, lambda_delta = {s.lambda_delta}, '
-            f'gamma_s = {s.gamma_s:g}, gamma_p = {s.gamma_p}). Prior: {100 * s.prior_fraction:.0f}% of the '
+            f'gamma_s = {s.gamma_s:g}, gamma_p = {s.gamma_p}). Prior: '
+            f'{100 * s.prior_fraction:.0f}% of the '
             f'ground-truth splat, {100 * s.unknown_fraction:.0f}% of the non-wall objects left '
             f'out, no information (std {s.prior_std} m); online mapping (voxel {s.voxel_size} m) '
             f'of a {s.width}x{s.height_px} RGB-D frame ({hfov:.1f} deg horizontal FOV, '
