@@ -38,9 +38,23 @@ def test_ratios_headroom_and_later_folders_replace_trials(tmp_path):
     by, v_des = m.load([base, new])
     assert v_des == 0.5 and by[('room', 0, 'ours')]['goal_time'] == 20.0
     rows = {(k, s): rest for k, s, *rest in m.rows(by, v_des)}
-    g, r_so, r_c, head = rows[('room', 0)]
+    g, r_so, r_c, head, r_km, cap = rows[('room', 0)]
     assert r_so == pytest.approx(0.8) and r_c == pytest.approx(0.8)
     assert head == pytest.approx(10.0 / 0.5 / 25.0)      # 20 s at cruise speed of 25 s
-    g, r_so, r_c, head = rows[('room', 1)]
+    assert math.isnan(r_km) and math.isnan(cap)          # no known-map reference here
+    g, r_so, r_c, head, r_km, cap = rows[('room', 1)]
     assert math.isnan(r_so) and math.isnan(r_c) and head == pytest.approx(0.6)
     assert m.median([0.8, math.nan, 0.6]) == (pytest.approx(0.7), 2)
+
+
+def test_known_map_ratio_and_the_share_of_its_gap_ours_closes(tmp_path):
+    m = _script()
+    d = _write(tmp_path / 'km', [_r('room', 0, 'safety-only', 30.0), _r('room', 0, 'ours', 25.0),
+                                 _r('room', 0, 'known-map', 20.0),
+                                 _r('room', 1, 'safety-only', 20.0), _r('room', 1, 'ours', 21.0),
+                                 _r('room', 1, 'known-map', 19.5)])
+    rows = {(k, s): rest for k, s, *rest in m.rows(*m.load([d]))}
+    *_, r_km, cap = rows[('room', 0)]
+    assert r_km == pytest.approx(2 / 3) and cap == pytest.approx(0.5)   # 5 s of the 10 s gap
+    *_, r_km, cap = rows[('room', 1)]
+    assert r_km == pytest.approx(0.975) and math.isnan(cap)            # a gap under 5%: none
