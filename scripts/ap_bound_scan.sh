@@ -23,9 +23,17 @@ declare -A SETS=(
   [pitch15-k30-gamma-s-0.5]="--set camera_pitch_deg=15 --set info_noise_scale=30 --set gamma_s=0.5"
   [geometry-planner]="--set risk_inflation=false"
   [mask-on-plain-path]="--set ours_mask_path=plain"
+  [geometry-planner-pitch15]="--set risk_inflation=false --set camera_pitch_deg=15"
+  [geometry-planner-pitch15-k30]="--set risk_inflation=false --set camera_pitch_deg=15 --set info_noise_scale=30"
+  [geometry-planner-pitch15-prior-0.6]="--set risk_inflation=false --set camera_pitch_deg=15 --set prior_fraction=0.6"
+  [geometry-planner-pitch15-prior-1.0]="--set risk_inflation=false --set camera_pitch_deg=15 --set prior_fraction=1.0"
+  [geometry-planner-pitch15-gamma-s-0.5]="--set risk_inflation=false --set camera_pitch_deg=15 --set gamma_s=0.5"
+  [geometry-planner-pitch15-prior-0.6-k30]="--set risk_inflation=false --set camera_pitch_deg=15 --set prior_fraction=0.6 --set info_noise_scale=30"
 )
 ORDER=(default pitch15 gamma-s-0.3 v-1.0 k30 prior-std-0.5 pitch15-k30-gamma-s-0.5
-       geometry-planner mask-on-plain-path)
+       geometry-planner mask-on-plain-path geometry-planner-pitch15 geometry-planner-pitch15-k30
+       geometry-planner-pitch15-prior-0.6 geometry-planner-pitch15-prior-1.0
+       geometry-planner-pitch15-gamma-s-0.5 geometry-planner-pitch15-prior-0.6-k30)
 [ $# -gt 0 ] && ORDER=("$@")
 PY=.venv/bin/python
 mkdir -p "$OUT"
