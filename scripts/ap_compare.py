@@ -12,7 +12,8 @@ information, the bound of what perception can buy. The last line gives the media
 method on safety-only's path can at best reach the median headroom ratio, and no perception
 method the median known-map ratio; the issue's target (ours <= 0.7 x safety-only) needs
 both <= 0.7. Where known-map is at least 5% faster than safety-only, "captured" is the share
-of that gap ours closes: (safety-only - ours) / (safety-only - known-map), 1 = all of it.
+of that gap ours closes: (safety-only - ours) / (safety-only - known-map), 1 = all of it
+(-inf where ours did not reach the goal; the medians line counts the gaps ours reached).
 
     .venv/bin/python scripts/ap_compare.py runs/experiments/active-perception-norisk-yaw-yield
 """
@@ -84,7 +85,7 @@ def main():
     print(f'medians: ours/safety-only {mso:.2f} ({nso} runs both reached), ours/CAAP {mc:.2f} '
           f'({nc}), safety-only headroom {mh:.2f} ({nh}; min {low:.2f}), known-map/safety-only '
           f'{mk:.2f} ({nk})' + (f'; ours captured {sum(c >= 0.5 for c in caps)} of the '
-                                f'{len(caps)} gaps >= 5% by half or more' if caps else ''))
+                                f'{len(caps)} gaps >= 5% it reached by half or more' if caps else ''))
 
 
 if __name__ == '__main__':
