@@ -64,7 +64,8 @@ Ground truth (collisions, clearance) comes from the scene's meshes,
 independent of the map. Reported per scene kind (median over seeds): goal
 time, path length, mean speed, mean h_s, mean h_p; a trajectory figure marks
 the steps where the perception row is binding (yellow) or relaxed by the
-slack (red).
+slack (red), and a goal-time figure sets each scene's methods against
+safety-only's time and the known-map bound.
 """
 from __future__ import annotations
 
@@ -1059,6 +1060,44 @@ def _figures(out: Output, s: Settings, trials: List[Trial]):
     axes[-1, 0].set_xlabel('t [s]')
     axes[-1, 1].set_xlabel('t [s]')
     out.figure(fig, 'active_perception_signals')
+    goal_time_figure(out, s, [t.summary for t in trials])
+
+
+def goal_time_figure(out: Output, s: Settings, results):
+    """Each scene's goal time per method over safety-only's, with the known-map bound as the
+    floor no perception method can go below (``results``: the per-trial summaries); a run that
+    did not reach the goal is drawn at the top edge."""
+    by = {(r['kind'], r['seed'], r['method']): r for r in results}
+    scenes = sorted({(r['kind'], r['seed']) for r in results})
+    if not scenes or not any(k[2] == 'safety-only' for k in by):
+        return
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(scenes)), 3.4))
+    top = 1.6
+    x = np.arange(len(scenes))
+    style = {'ours': ('o', 'tab:blue'), 'caap': ('s', 'tab:orange'),
+             KNOWN_MAP: ('_', 'k')}
+    for m in [m for m in s.methods if m != 'safety-only']:
+        ratio = []
+        for kind, seed in scenes:
+            a, ref = by.get((kind, seed, m)), by.get((kind, seed, 'safety-only'))
+            if a is None or ref is None or not ref['reached']:
+                ratio.append(math.nan)
+            else:
+                ratio.append(a['goal_time'] / ref['goal_time'] if a['reached'] else top)
+        marker, color = style.get(m, ('x', 'tab:gray'))
+        ax.plot(x, np.minimum(ratio, top), marker, color=color, ms=11 if m == KNOWN_MAP else 5,
+                mew=2 if m == KNOWN_MAP else 1, ls='none', label=m)
+    ax.axhline(1.0, color='tab:gray', lw=0.8, label='safety-only')
+    ax.axhline(0.7, color='tab:red', lw=0.8, ls='--', label='target (0.7)')
+    ax.set_xticks(x, [f'{k[0]}{k[1]}' for k in scenes], rotation=60, fontsize=7)
+    ax.set_ylim(0.3, top + 0.05)
+    ax.set_ylabel('goal time / safety-only')
+    ax.set_title('per scene (not reached: drawn at the top; none where safety-only stalled); '
+                 'known-map: the map known from the start, no perception method goes below it',
+                 fontsize=7)
+    ax.legend(fontsize=7, ncol=5, loc='lower left')
+    out.figure(fig, 'active_perception_goal_times')
 
 
 def main(trials=None, seed=0, out_dir='results/active-perception', quick=False, progress=print,
