@@ -170,7 +170,8 @@ def test_table_medians_and_targets():
     assert 'not comparable' in ap._known_map_bound(math.inf, 20.0)
     assert 'per run 0.90, 0.80-1.00 over 3' in ap._known_map_bound(18.0, 20.0, [0.8, 0.9, 1.0])
     km = [_trial('room', 0, 'known-map', 9.0), _trial('room', 1, 'known-map', 12.0)]
-    assert ap._paired_ratios(trials + km, 'known-map', 'safety-only') == [9.0 / 20, 12.0 / 16]
+    assert ap._paired_ratios([t.summary for t in trials + km], 'known-map',
+                             'safety-only') == [9.0 / 20, 12.0 / 16]
 
 
 def test_known_map_starts_from_the_whole_splat_at_known_std(room):

@@ -34,6 +34,7 @@ from __future__ import annotations
 import heapq
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Optional
 
@@ -259,6 +260,16 @@ class OccupancyGrid:
         """Undo :meth:`add` for Gaussians that left the map (same means/opacity/clearance
         as added)."""
         self._apply(means, opacity, -1, clearance)
+
+    @contextmanager
+    def plain_inflation(self):
+        """Within the block the grid blocks by the plain inflation alone (``relaxed``: the
+        risk-aware radii off), restored after."""
+        before, self.relaxed = self.relaxed, True
+        try:
+            yield self
+        finally:
+            self.relaxed = before
 
     # --- queries -------------------------------------------------------------------------
     @property
@@ -506,8 +517,7 @@ class ReplanningPlanner:
         no such segment): the plain grid's path, if it has one that does better (replanned
         on the risk grid at the next map change, since such a path is blocked there)."""
         r = self.last
-        self.grid.relaxed = True
-        try:
+        with self.grid.plain_inflation():
             if r.ok and self.grid.segment_free(r.poses[-1, :2], goal_xy):
                 tail = _resample(np.array([r.poses[-1, :2], goal_xy]), self.astar.pose_spacing)
                 r.poses = np.vstack([r.poses[:-1], tail])
@@ -515,8 +525,6 @@ class ReplanningPlanner:
                 self.fallbacks += 1
                 return
             plain = self.astar.plan(xy, goal_xy)
-        finally:
-            self.grid.relaxed = False
         if plain.ok and (not r.ok or not plain.goal_moved):
             plain.relaxed = True
             self.last = plain

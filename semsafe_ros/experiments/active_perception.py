@@ -439,12 +439,8 @@ def uncertainty_clearance(gmap, bp) -> np.ndarray:
 def plain_path(planner, xy, goal_xy) -> Optional[np.ndarray]:
     """The A* path from xy to the goal on ``planner``'s grid with the plain inflation (the
     risk-aware radii off: the way the robot would go were the map certain), or None."""
-    grid = planner.grid
-    relaxed, grid.relaxed = grid.relaxed, True
-    try:
+    with planner.grid.plain_inflation():
         r = planner.astar.plan(xy, goal_xy)
-    finally:
-        grid.relaxed = relaxed
     return r.poses if r.ok else None
 
 
@@ -868,7 +864,8 @@ def tables(s: Settings, trials: List[Trial]):
         km = agg.get((kind, KNOWN_MAP))
         if km and n:
             parts.append(_known_map_bound(km['goal_time'], n['goal_time'],
-                                          _paired_ratios(ts, KNOWN_MAP, 'safety-only')))
+                                          _paired_ratios([t.summary for t in ts], KNOWN_MAP,
+                                                         'safety-only')))
         if parts:
             lines.append(f'- {kind}: ' + '; '.join(parts))
     lines += ['', 'Per run (the runs behind the medians):', '']
@@ -909,23 +906,18 @@ def paired_report(results) -> str:
             line += (', median binding '
                      f'{_median([r.get("binding_fraction", math.nan) for r in rs]):.2f}')
         if m != 'safety-only':
-            both, only_m, only_s = [], 0, 0
+            both, only_m, only_s = _paired_ratios(results, m, 'safety-only'), 0, 0
             for (kind, seed, mm), r in by.items():
                 ref = by.get((kind, seed, 'safety-only'))
-                if mm != m or ref is None:
-                    continue
-                if r['reached'] and ref['reached']:
-                    both.append(r['goal_time'] / ref['goal_time'])
-                only_m += int(r['reached'] and not ref['reached'])
-                only_s += int(ref['reached'] and not r['reached'])
+                if mm == m and ref is not None:
+                    only_m += int(r['reached'] and not ref['reached'])
+                    only_s += int(ref['reached'] and not r['reached'])
             if both:
                 line += (f'; goal time / safety-only\'s in the {len(both)} runs both reached: '
                          f'median {_median(both):.2f} (range {min(both):.2f}-{max(both):.2f})')
             line += f'; reached where safety-only did not: {only_m}, the reverse: {only_s}'
             if m == 'ours':   # and against CAAP, run by run
-                vs = [r['goal_time'] / by[(k[0], k[1], 'caap')]['goal_time']
-                      for k, r in by.items() if k[2] == 'ours' and (k[0], k[1], 'caap') in by
-                      and r['reached'] and by[(k[0], k[1], 'caap')]['reached']]
+                vs = _paired_ratios(results, 'ours', 'caap')
                 if vs:
                     line += (f'; goal time / CAAP\'s in the {len(vs)} runs both reached: median '
                              f'{_median(vs):.2f} (range {min(vs):.2f}-{max(vs):.2f})')
@@ -933,12 +925,12 @@ def paired_report(results) -> str:
     return '\n'.join(lines)
 
 
-def _paired_ratios(trials, a: str, b: str) -> List[float]:
-    """Goal time of method ``a`` over ``b``'s in each scene of ``trials`` both reached."""
-    by = {(t.kind, t.seed, t.method): t for t in trials}
-    return [t.goal_time / by[(t.kind, t.seed, b)].goal_time for t in trials
-            if t.method == a and t.reached and (t.kind, t.seed, b) in by
-            and by[(t.kind, t.seed, b)].reached]
+def _paired_ratios(results, a: str, b: str) -> List[float]:
+    """Goal time of method ``a`` over ``b``'s in each scene both reached (``results``: the
+    per-trial summaries)."""
+    by = {(r['kind'], r['seed'], r['method']): r for r in results}
+    return [r['goal_time'] / by[(k, s, b)]['goal_time'] for (k, s, m), r in by.items()
+            if m == a and r['reached'] and (k, s, b) in by and by[(k, s, b)]['reached']]
 
 
 def _known_map_bound(known, safety_only, paired=()):
