@@ -3,7 +3,7 @@
 # whole node graph over ROS topics, recorded to MCAP, stopped at the goal or a timeout,
 # with a summary and a trajectory / h_s / h_p plot (semsafe_ros/ros/demo.py).
 #
-#   scripts/demo.sh [--out runs/demo] [--scene room|corridor|office] [--seed 0]
+#   scripts/demo.sh [--out runs/demo] [--scene room|corridor|office|hall] [--seed 0]
 #                   [--perception on|off|auto] [--sim-seconds 40] [--timeout 150]
 #
 # Writes OUT/run.mcap (Foxglove: config/foxglove_layout.json), OUT/summary.json,

@@ -6,7 +6,8 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, ReplanningPlanner
+from semsafe_ros.control.planner import (AStarPlanner, GridParams, OccupancyGrid,
+                                         ReplanningPlanner, path_length, remaining_length)
 
 
 def wall(x, y0, y1, z=0.0, n=200):
@@ -154,6 +155,31 @@ def test_replanning_when_the_map_blocks_the_path():
     p2 = rp.update((-1.4, 0.0), (1.5, 0.0))
     assert rp.replans == 2 and p2 is not p1 and not rp.path_blocked(p2)
     assert rp.update((-1.4, -1.5), (1.5, 0.0)) is not p2 and rp.replans == 3   # robot left the path
+
+
+def test_shorter_path_taken_once_the_map_opens_it_and_only_with_shorter_by():
+    params = GridParams(resolution=0.05, robot_radius=0.1)
+    door = wall(0.0, -0.5, 0.5)          # a wall with a doorway at y in (-0.5, 0.5), closed
+    side = np.vstack([wall(0.0, -2.0, -0.5), wall(0.0, 0.5, 1.2)])
+    plans = {}
+    for shorter_by in (0.0, 1.0, 50.0):
+        grid = OccupancyGrid((-2, -2), (80, 80), params)
+        grid.add(side, np.ones(len(side)))
+        grid.add(door, np.ones(len(door)))
+        rp = ReplanningPlanner(grid, shorter_by=shorter_by)
+        p1 = rp.update((-1.5, 0.0), (1.5, 0.0))
+        assert p1 is not None and p1[:, 1].max() > 1.2            # round the wall's end
+        grid.remove(door, np.ones(len(door)))                      # the doorway is seen free
+        p2 = rp.update(p1[1, :2], (1.5, 0.0))
+        plans[shorter_by] = (p1, p2, rp)
+    p1, p2, rp = plans[0.0]
+    assert p2 is p1 and rp.replans == 1                           # off: the long way stays
+    p1, p2, rp = plans[1.0]
+    assert p2 is not p1 and rp.reason == 'shorter' and rp.replans == 2
+    assert np.abs(p2[:, 1]).max() < 0.5                           # through the doorway
+    p1, p2, rp = plans[50.0]
+    assert p2 is p1                                                # not that much shorter
+    assert remaining_length(p1, p1[0, :2]) == pytest.approx(path_length(p1))
 
 
 def test_failed_plan_is_retried_only_when_something_changed():

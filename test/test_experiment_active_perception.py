@@ -468,3 +468,52 @@ def test_recorded_steps_sees_every_step_and_restores_the_step():
     assert ap.step_with_row is step
     with pytest.raises(SystemExit):
         ap.trial_parser('t').parse_args(['room', '0', 'nobody'])
+
+
+
+def test_risk_std_normal_takes_the_informed_direction_of_a_surface(room):
+    """A view informs a wall Gaussian along its normal only: 'max' keeps the prior's in-plane
+    std, 'normal' the informed one; a Gaussian without a normal gets the largest either way."""
+    from semsafe_ros.map import GaussianMap
+    from semsafe_ros.safety.avar import c_epsilon
+    s = ap.Settings()
+    maps = ap._Maps(s, (room.bounds[0], room.bounds[1]))
+    g = GaussianMap.from_covariances(np.array([[2.0, 2.0, 0.5], [3.0, 2.0, 0.5]]),
+                                     np.broadcast_to(1e-6 * np.eye(3), (2, 3, 3)),
+                                     opacity=np.full(2, 0.9))
+    g.info = np.zeros((2, 3, 3))
+    g.info[:, 0, 0] = 1.0 / 0.01 ** 2 - s.reg       # std 1 cm along x, the prior's in y, z
+    g.normals = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])   # the second: no normal
+    g.invalidate()
+    c = c_epsilon(s.epsilon)
+    assert ap.uncertainty_clearance(g, maps.bp, 'max') == pytest.approx([c * s.prior_std] * 2,
+                                                                       rel=1e-6)
+    normal = ap.uncertainty_clearance(g, maps.bp, 'normal')
+    assert normal[0] == pytest.approx(c * 0.01, rel=1e-3)
+    assert normal[1] == pytest.approx(c * s.prior_std, rel=1e-6)
+    with pytest.raises(ValueError):
+        ap.Settings(risk_std='min')
+
+@pytest.mark.parametrize('seed', [0, 3])
+def test_hall_doorway_is_what_the_map_knows_of_it(seed):
+    """The hall scene's design: its doorway is on the plain inflation's path and on the known
+    map's risk-grid path, and off the risk-grid path of the partial prior (the way round the
+    partition's end, 1.5-2x as long)."""
+    from semsafe_ros.control.planner import ReplanningPlanner, path_length
+    from semsafe_ros.sim.scenes import make_scene
+    scene = make_scene('hall', seed)
+    s = ap.Settings()
+    direct = float(np.linalg.norm(scene.goal[:2] - scene.start[:2]))
+    lengths = {}
+    for method in ('safety-only', ap.KNOWN_MAP):
+        maps = ap._Maps(s, (scene.bounds[0], scene.bounds[1]))
+        maps.update(ap.start_map(scene, s, method, seed)[0])
+        planner = ReplanningPlanner(maps.grid)
+        plan = planner.update(scene.start[:2], scene.goal[:2])
+        assert plan is not None and not planner.last.relaxed
+        lengths[method] = path_length(plan)
+        if method == 'safety-only':
+            plain = ap.plain_path(planner, scene.start[:2], scene.goal[:2])
+            assert path_length(plain) < 1.15 * direct
+    assert lengths[ap.KNOWN_MAP] < 1.15 * direct
+    assert lengths['safety-only'] > 1.4 * direct

@@ -9,7 +9,7 @@ def add_parser(sub):
                                    '(per-triangle class ids) and splat.ply (a ground-truth '
                                    'Gaussian map with class_id and kappa) to DIR.')
     p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
-    p.add_argument('--kind', default='room', choices=['room', 'corridor', 'office'],
+    p.add_argument('--kind', default='room', choices=['room', 'corridor', 'office', 'hall'],
                    help='scene layout (default room)')
     p.add_argument('--out', required=True, help='output directory (created)')
     p.add_argument('--splat-density', type=float, default=150.0,

@@ -9,7 +9,7 @@ def add_parser(sub):
                                    'scene meshes; prints the run summary.')
     src = p.add_mutually_exclusive_group()
     src.add_argument('--scene', help='scene directory written by "semsafe scene"')
-    src.add_argument('--kind', default='room', choices=['room', 'corridor', 'office'],
+    src.add_argument('--kind', default='room', choices=['room', 'corridor', 'office', 'hall'],
                      help='generate a scene of this kind (default room)')
     p.add_argument('--seed', type=int, default=0, help='scene seed (default 0)')
     p.add_argument('--dynamics', default='unicycle', choices=['unicycle', 'ackermann'],

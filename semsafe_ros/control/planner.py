@@ -27,7 +27,9 @@ inside the inflation) or goal is moved to the nearest free cell. The cell path
 is shortened by line-of-sight shortcuts and resampled into (x, y, yaw) poses,
 ready for ``nav_msgs/Path``. :class:`ReplanningPlanner` replans when the goal
 changes, the grid changed and the current path became blocked, or the robot
-left the path.
+left the path; with ``shorter_by`` > 0 also when the grid changed and a path
+that much shorter than what is left of the current one has opened (a doorway
+found free once its sides are observed).
 """
 from __future__ import annotations
 
@@ -495,13 +497,30 @@ def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
     return np.vstack(out)
 
 
+def path_length(path: np.ndarray) -> float:
+    """Length of a (K, >=2) path's polyline."""
+    P = np.asarray(path, float)[:, :2]
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) if len(P) > 1 else 0.0
+
+
+def remaining_length(path: np.ndarray, xy) -> float:
+    """Length from xy to the path's point nearest it, then along the path to its end."""
+    P = np.asarray(path, float)[:, :2]
+    k = int(np.argmin(np.linalg.norm(P - np.asarray(xy, float)[:2], axis=1)))
+    return float(np.linalg.norm(P[k] - np.asarray(xy, float)[:2])) + path_length(P[k:])
+
+
 class ReplanningPlanner:
     """Keeps a path to the goal and replans when it has to (see module doc)."""
 
-    def __init__(self, grid: OccupancyGrid, max_deviation: float = 0.5, pose_spacing=None):
+    def __init__(self, grid: OccupancyGrid, max_deviation: float = 0.5, pose_spacing=None,
+                 shorter_by: float = 0.0):
         self.grid = grid
         self.astar = AStarPlanner(grid, pose_spacing)
         self.max_deviation = max_deviation
+        # [scene units] on a grid change, take a new plan this much shorter than the rest of
+        # the current path (0: off; the margin keeps near-equal plans from alternating)
+        self.shorter_by = shorter_by
         self.path: Optional[np.ndarray] = None
         self.last: Optional[PlanResult] = None
         self._goal = None
@@ -530,6 +549,18 @@ class ReplanningPlanner:
             self.last = plain
             self.fallbacks += 1
 
+    def _take_if_shorter(self, xy, goal_xy) -> np.ndarray:
+        """The current path, or a new risk-grid plan when it is ``shorter_by`` shorter than
+        the current path from its point nearest xy on (a plain-inflation fallback never
+        replaces a path, since it is blocked on the risk grid)."""
+        r = self.astar.plan(xy, goal_xy)
+        if r.ok and not r.goal_moved and (path_length(r.poses) <
+                                          remaining_length(self.path, xy) - self.shorter_by):
+            self.reason = 'shorter'
+            self.last, self.path = r, r.poses
+            self.replans += 1
+        return self.path
+
     def path_blocked(self, path: np.ndarray) -> bool:
         if len(path) < 2:
             return False
@@ -554,7 +585,10 @@ class ReplanningPlanner:
             reason = 'path blocked'
         elif np.min(np.linalg.norm(self.path[:, :2] - xy, axis=1)) > self.max_deviation:
             reason = 'off path'
+        changed = self.grid.version != self._version
         self._version = self.grid.version
+        if reason is None and changed and self.shorter_by > 0:
+            return self._take_if_shorter(xy, goal_xy)
         if reason is None:
             return self.path
         self.reason = reason

@@ -90,7 +90,7 @@ OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's o
 
 @dataclass
 class Settings:
-    kinds: Sequence[str] = ('room', 'corridor', 'office')
+    kinds: Sequence[str] = ('room', 'corridor', 'office', 'hall')
     seeds: int = 5                   # scenes per kind: seed .. seed + seeds - 1
     methods: Sequence[str] = ALL_METHODS
     steps: int = 1200                # time limit steps * dt
@@ -114,6 +114,17 @@ class Settings:
     # c_eps sqrt(lambda_max(Sigma_pos)) (GridParams.risk_inflation, 0.1 m classes up to
     # 0.5 m), so the path keeps off where the barrier's h_s is 0 near uncertain obstacles.
     risk_inflation: bool = True
+    # The std the risk inflation takes of each Gaussian: 'max', sqrt(lambda_max(Sigma_pos)), or
+    # 'normal', the std along its surface normal (sqrt(n^T Sigma_pos n); 'max' where it has no
+    # normal). Views of a surface inform its points along the normal only (a point can slide
+    # in a featureless plane, the aperture problem), so under 'max' an observed wall keeps the
+    # prior's in-plane std and its risk inflation never shrinks (scripts/ap_doorway_views.py);
+    # the barrier, directional, is not held by it.
+    risk_std: str = 'max'
+    # [m] the planner also replans when the map changed and a path this much shorter than
+    # the rest of the current one has opened (ReplanningPlanner.shorter_by; 0: off, the
+    # runs before this setting): a doorway that observation shows wide enough is taken.
+    replan_shorter: float = 1.0
     stall_time: float = 20.0         # [s] a run that moves < 0.1 m in this long has stopped
     # What is known at the start.
     prior_fraction: float = 0.2      # of the ground-truth splat's Gaussians (floor removed)
@@ -243,7 +254,8 @@ class Settings:
                 and self.info_noise_scale > 0 and 0 <= self.hfov_deg < 180
                 and -90 < self.camera_pitch_deg < 90 and self.gamma_s > 0
                 and 0 < self.known_std < self.prior_std
-                and self.ours_mask_path in ('plan', 'plain')):
+                and self.ours_mask_path in ('plan', 'plain') and self.replan_shorter >= 0
+                and self.risk_std in ('max', 'normal')):
             raise ValueError(f'{NAME}: invalid settings {self}')
 
     @classmethod
@@ -422,18 +434,27 @@ class _Maps:
             self.grid.remove(*self._in_grid)
         self._in_grid = (obs.means.copy(), obs.opacity.copy())
         if self.s.risk_inflation:
-            self._in_grid += (uncertainty_clearance(obs, self.bp),)
+            self._in_grid += (uncertainty_clearance(obs, self.bp, self.s.risk_std),)
         self.grid.add(*self._in_grid)
 
 
-def uncertainty_clearance(gmap, bp) -> np.ndarray:
+def uncertainty_clearance(gmap, bp, std: str = 'max') -> np.ndarray:
     """(N,) the barrier's AV@R uncertainty term of each Gaussian, direction-free:
-    ``c_eps sqrt(lambda_max(Sigma_pos))`` (the barrier's ``c_eps s`` over Sigma_pos with
-    ``s`` at its largest), Sigma_pos from ``bp.uncertainty`` as the barrier forms it."""
+    ``c_eps s`` with Sigma_pos from ``bp.uncertainty`` as the barrier forms it and ``s`` its
+    largest std (``std='max'``: sqrt(lambda_max), the barrier's ``s`` at its largest) or the
+    std along the Gaussian's normal (``'normal'``; the largest for those without one)."""
     from semsafe_ros.safety.avar import c_epsilon, max_std, sym6
     if len(gmap) == 0:
         return np.zeros(0)
-    return c_epsilon(bp.epsilon) * max_std(sym6(gmap.position_covariance(bp.uncertainty)))
+    cov = gmap.position_covariance(bp.uncertainty)
+    s = max_std(sym6(cov))
+    if std == 'normal' and gmap.normals is not None:
+        n = np.asarray(gmap.normals, float)
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 0.5
+        u = n[ok] / norm[ok, None]
+        s[ok] = np.sqrt(np.maximum(np.einsum('ni,nij,nj->n', u, cov[ok], u), 0.0))
+    return c_epsilon(bp.epsilon) * s
 
 
 def plain_path(planner, xy, goal_xy) -> Optional[np.ndarray]:
@@ -496,7 +517,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     maps = _Maps(s, (scene.bounds[0], scene.bounds[1]))
     maps.update(fusion.map)
     goal = np.asarray(scene.goal, float)
-    nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid),
+    nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid,
+                                                              shorter_by=s.replan_shorter),
                           pursuit=PurePursuit(lookahead=s.lookahead, v_des=s.v_des,
                                               goal_tolerance=0.5 * s.goal_tolerance))
     ctrl = CbfQpController(dyn, QpParams(dt=s.dt, lambda_delta=s.lambda_delta,

@@ -467,7 +467,7 @@ def plot_demo(bag, scene, png, summary, series=None):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='scripts/demo.sh', description=__doc__.split('\n\n')[0])
     ap.add_argument('--out', default=str(REPO / 'runs' / 'demo'), help='run folder')
-    ap.add_argument('--scene', default='room', choices=['room', 'corridor', 'office'])
+    ap.add_argument('--scene', default='room', choices=['room', 'corridor', 'office', 'hall'])
     ap.add_argument('--seed', type=int, default=0, help='scene seed')
     ap.add_argument('--perception', default='on', choices=['auto', 'on', 'off'],
                     help='on (default): the perception row in the graph; auto: on only when '

@@ -30,7 +30,7 @@ import numpy as np
 from semsafe_ros.map import GaussianMap, read_ply, write_ply
 from semsafe_ros.map.gaussians import SH_C0, logit, rotmat_to_quat
 
-KINDS = ('room', 'corridor', 'office')
+KINDS = ('room', 'corridor', 'office', 'hall')
 
 # Class names (shared with the labeller's config/semantics.yaml) and the
 # default kappa (smaller = more hazardous, DESIGN.md section 2). Used when the
@@ -405,13 +405,15 @@ WALL_H = 2.5         # wall height [m]
 DOOR_W = 1.0         # door opening [m]
 
 
-def _wall_with_doors(p0, p1, doors: Sequence[float], label='wall') -> List[SceneObject]:
-    """Wall segment from p0 to p1 (xy), with door openings centred at the fractions ``doors``."""
+def _wall_with_doors(p0, p1, doors: Sequence[float], label='wall',
+                     width: float = DOOR_W) -> List[SceneObject]:
+    """Wall segment from p0 to p1 (xy), with openings ``width`` wide centred at the fractions
+    ``doors``."""
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     length = float(np.linalg.norm(p1 - p0))
     d = (p1 - p0) / length
     yaw = math.atan2(d[1], d[0])
-    cuts = sorted((f * length - DOOR_W / 2, f * length + DOOR_W / 2) for f in doors)
+    cuts = sorted((f * length - width / 2, f * length + width / 2) for f in doors)
     out, s = [], 0.0
     for lo, hi in cuts + [(length, length)]:
         if lo - s > 0.05:
@@ -615,7 +617,50 @@ def _office(rng) -> dict:
                                  [hi[0] + WALL_T, hi[1] + WALL_T, WALL_H]]))
 
 
-_GENERATORS = {'room': _room, 'corridor': _corridor, 'office': _office}
+def _hall(rng) -> dict:
+    """A hall split by a partition wall with a narrow doorway on the line from start to goal
+    and a wide opening at one end.
+
+    Built for the question active perception answers: the doorway (1.2-1.4 m) is open to a
+    robot that knows the partition's faces to a few cm, and closed to one whose map holds
+    them at the prior's uncertainty (the A* grid's risk inflation of an unobserved wall
+    Gaussian is ~0.5 m on each side); the way round by the end opening is 1.5-2x as long.
+    Start and goal lie up to 3.5-4 m either side of the doorway, the start facing it.
+    """
+    W, D = rng.uniform(10.0, 12.0), rng.uniform(7.0, 9.0)
+    lo, hi = np.array([0.0, 0.0]), np.array([W, D])
+    xp = rng.uniform(0.45, 0.55) * W                      # the partition's x
+    open_w, gap_w = rng.uniform(2.6, 3.0), rng.uniform(1.2, 1.4)
+    y_line = rng.uniform(1.6, 2.4)                        # start and goal y (from the closed end)
+    y_gap = y_line + rng.uniform(-0.3, 0.3)
+    flip = bool(rng.integers(2))                          # the end opening at y = D or y = 0
+    fy = (lambda y: D - y) if flip else (lambda y: y)
+    objs = [_floor(lo - WALL_T, hi + WALL_T)]
+    objs += _wall_with_doors((0, 0), (W, 0), [])
+    objs += _wall_with_doors((W, 0), (W, D), [])
+    objs += _wall_with_doors((W, D), (0, D), [])
+    objs += _wall_with_doors((0, D), (0, 0), [])
+    p_len = D - open_w
+    objs += _wall_with_doors((xp, fy(0.0)), (xp, fy(p_len)), [y_gap / p_len], width=gap_w)
+    # 1.2 m off the end walls: outside the A* grid's inflation of their unobserved prior
+    start = np.array([max(xp - rng.uniform(3.5, 4.0), 1.2), fy(y_line), 0.0, 0.0])
+    goal = np.array([min(xp + rng.uniform(3.5, 4.0), W - 1.2),
+                     fy(y_line + rng.uniform(-0.4, 0.4)), 0.0])
+    # Furniture and people away from the straight line through the doorway and the
+    # way round, so the two routes stay what they are.
+    line = [start[:2] + t * (goal[:2] - start[:2]) for t in np.linspace(0, 1, 12)]
+    end = np.array([xp, fy(D - open_w / 2)])
+    detour = [a + t * (b - a) for a, b in ((start[:2], end), (end, goal[:2]))
+              for t in np.linspace(0, 1, 8)]
+    partition = [np.array([xp, y]) for y in np.arange(0.0, D, 0.3)]
+    placer = _Placer(rng, lo + 0.2, hi - 0.2, line + detour + partition, gap=1.0)
+    _fill(placer, rng, rng.integers(2, 4), rng.integers(1, 3), 0, rng.integers(2, 5), clear_r=1.0)
+    return dict(objects=objs + placer.placed, start=start, goal=goal,
+                bounds=np.array([[lo[0] - WALL_T, lo[1] - WALL_T, 0.0],
+                                 [hi[0] + WALL_T, hi[1] + WALL_T, WALL_H]]))
+
+
+_GENERATORS = {'room': _room, 'corridor': _corridor, 'office': _office, 'hall': _hall}
 
 
 def make_scene(kind: str = 'room', seed: int = 0, splat_density: float = 150.0,
