@@ -16,6 +16,9 @@ it prints:
   the robot), ``back`` and ``ends`` (the faces across the doorway); ``front>cam`` is the front
   face above the camera's top view line at that distance.
 
+Last, the front-face Gaussians still at the prior's largest std and their information
+(trace of H_i): informed along the surface normal, the prior's std left in the plane.
+
     .venv/bin/python scripts/ap_doorway_views.py 0 --distance 3.5
     .venv/bin/python scripts/ap_doorway_views.py 0 --distance 1.5 --set camera_pitch_deg=15
 """
@@ -113,6 +116,14 @@ def main():
         if n < a.frames:
             fr = world.observe()
             fusion.integrate(fr.rgb, fr.depth, cam, fr.T_world_camera)
+    # The aperture effect: informed along the normal, the prior's std left in the plane.
+    front = face['front'] | face['front>cam']
+    held = front & (clr >= 0.98 * ap.uncertainty_clearance(prior.subset(np.arange(1)), maps.bp)[0])
+    if held.any() and maps.gmap.info is not None:
+        tr = np.trace(maps.gmap.info[held], axis1=1, axis2=2)
+        print(f'front-face Gaussians at the prior largest std after {a.frames} views: '
+              f'{held.sum()} of {front.sum()}, information trace up to {tr.max():.0f} m^-2 '
+              f'(median {np.median(tr):.0f})')
 
 
 if __name__ == '__main__':

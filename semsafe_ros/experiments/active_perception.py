@@ -17,7 +17,8 @@ and every Gaussian in view accumulates its position information ``H_i``, which
 shrinks its ``Sigma_pos``. The barrier (``bound_low`` of the certified soft-
 min, AV@R clearance with ``Sigma_geo + Sigma_pos``), the occupancy grid of
 the planner and the perception inputs are rebuilt from each new map; the
-planner replans when its path becomes blocked or the robot leaves it.
+planner replans when its path becomes blocked or the robot leaves it, and takes a path
+``replan_shorter`` m shorter when the map opens one.
 
 This is the mechanism that lets perception buy speed: an unobserved prior
 Gaussian's clearance is ``c_eps prior_std`` smaller than an observed one's,
