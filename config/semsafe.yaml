@@ -80,6 +80,7 @@ astar_planner:
     inflation_margin: 0.05
     padding: 1.0
     max_deviation: 0.5
+    shorter_by: 0.0
 
 cbf_controller:
   ros__parameters:

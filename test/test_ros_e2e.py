@@ -176,10 +176,17 @@ def _children_alive(pids):
     return alive
 
 
+def _default_sigint():
+    # A shell cannot trap a signal ignored when it starts, and a suite run in the background
+    # (nohup, `&` without job control) hands its children SIGINT ignored: give bringup.sh
+    # the Ctrl-C a terminal would.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_bringup(tmp_path):
     p = subprocess.Popen(['bash', str(REPO / 'scripts' / 'bringup.sh'), '--run-dir',
                           str(tmp_path / 'run')], stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
+                         stderr=subprocess.STDOUT, text=True, preexec_fn=_default_sigint)
     pids, lines = {}, []
     while len(pids) < 5:
         line = p.stdout.readline()

@@ -50,6 +50,9 @@ class AStarPlannerNode(Node):
                                100.0)
         P['max_deviation'] = declare(self, 'max_deviation', 0.5, 'replan when the robot is '
                                      'this far off the path [m]', 0.01, 100.0)
+        P['shorter_by'] = declare(self, 'shorter_by', 0.0, 'on a map change, take a new path '
+                                  'this much shorter than the rest of the current one [m] '
+                                  '(0: off)', 0.0, 100.0)
         if P['z_max'] < P['z_min']:
             raise ValueError('z_max must be >= z_min')
         self.gmap = None
@@ -101,7 +104,7 @@ class AStarPlannerNode(Node):
                         self.goal[:2]])
         bounds = (*(pts.min(0) - P['padding']), *(pts.max(0) + P['padding']))
         self.grid = OccupancyGrid.from_map(self.gmap, params, bounds=bounds)
-        self.planner = ReplanningPlanner(self.grid, P['max_deviation'])
+        self.planner = ReplanningPlanner(self.grid, P['max_deviation'], shorter_by=P['shorter_by'])
 
     def replan(self):
         if self.gmap is None or self.odom is None or self.goal is None or not len(self.gmap):

@@ -624,7 +624,7 @@ def _hall(rng) -> dict:
     Built for the question active perception answers: the doorway (1.2-1.4 m) is open to a
     robot that knows the partition's faces to a few cm, and closed to one whose map holds
     them at the prior's uncertainty (the A* grid's risk inflation of an unobserved wall
-    Gaussian is ~0.5 m on each side); the way round by the end opening is 1.5-2x as long.
+    Gaussian is ~0.5 m on each side); the way round by the end opening is 1.4-1.8x as long.
     Start and goal lie up to 3.5-4 m either side of the doorway, the start facing it.
     """
     W, D = rng.uniform(10.0, 12.0), rng.uniform(7.0, 9.0)
