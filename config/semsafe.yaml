@@ -102,6 +102,9 @@ cbf_controller:
     gamma_p: 1.0
     lambda_delta: 10.0
     perception_min_h_s: 0.15   # [m] no information seeking closer than this (demo: 3/6 -> 6/6 runs reach the goal, docs/ros.md)
+    progress_window: 5.0       # [s] the perception row yields when the robot moved < progress_min in this long
+    progress_min: 0.1          # [m]
+    progress_hold: 5.0         # [s] for this long
     lookahead: 0.3
     v_des: 0.5
     goal_tolerance: 0.05

@@ -229,6 +229,12 @@ class Settings:
     # direction, the answer without the row is sent (step_with_row). Off by default (tried:
     # docs/simulator.md).
     ours_keep_turn: bool = False
+    # Both perception methods: the row is left out for progress_hold s once the robot has
+    # moved < progress_min m in progress_window s (ProgressGuard; window 0: never, the runs
+    # before this setting). Breaks CAAP's turn-in-place stall (docs/simulator.md).
+    progress_window: float = 5.0
+    progress_min: float = 0.1
+    progress_hold: float = 5.0
     lambda_delta: float = 10.0
     gamma_p: float = 1.0
     gamma_s: float = 1.0             # RowGains.gamma_s: the safety row (g.e) v >= -gamma_s h_s
@@ -256,7 +262,8 @@ class Settings:
                 and -90 < self.camera_pitch_deg < 90 and self.gamma_s > 0
                 and 0 < self.known_std < self.prior_std
                 and self.ours_mask_path in ('plan', 'plain') and self.replan_shorter >= 0
-                and self.risk_std in ('max', 'normal')):
+                and self.risk_std in ('max', 'normal') and self.progress_min >= 0
+                and self.progress_hold >= 0 and math.isfinite(self.progress_window)):
             raise ValueError(f'{NAME}: invalid settings {self}')
 
     @classmethod
@@ -486,6 +493,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     from semsafe_ros.control.closed_loop import GoalNominal
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import ReplanningPlanner
+    from semsafe_ros.control.progress import ProgressGuard, ProgressParams
     from semsafe_ros.control.rows import RowGains
     from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
     from semsafe_ros.perception.caap import CaapField, CaapParams, normalised_uncertainty
@@ -562,6 +570,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
     failures, goal_t, row, perception_errors, yielded = 0, math.inf, None, 0, 0
+    guard = ProgressGuard(ProgressParams(s.progress_window, s.progress_min, s.progress_hold))
+    held_for_progress = 0   # steps whose row was left out for want of progress
     counts = {'empty': 0}   # ours: periods without a row for want of information
     periods = []            # per perception period: a row or not
     caap_value = None   # CAAP: the last evaluation; its row_at(pose) each step in between
@@ -596,10 +606,12 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
             periods.append(row is not None)
         elif caap_value is not None:   # CAAP between refreshes: n held, h_p at this heading
             row = caap_value.row_at(pose)
-        r, sent = step_with_row(ctrl, x, u_ref, bv, row,
+        may_perceive = guard.update(k * s.dt, x[:2])
+        held_for_progress += int(row is not None and not may_perceive)
+        r, sent = step_with_row(ctrl, x, u_ref, bv, row if may_perceive else None,
                                 method == 'ours' and s.ours_yield_to_safety,
                                 keep_turn=method == 'ours' and s.ours_keep_turn)
-        yielded += int(row is not None and sent is None)
+        yielded += int(row is not None and may_perceive and sent is None)
         failures += int(not r.ok)
         rec = world.step(r.u)
         near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) < 1.5
@@ -629,6 +641,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     # steps whose row was held back because the safety row binds (ours_yield_to_safety)
     tr.summary['yielded_fraction'] = yielded / max(len(tr.h_s), 1)
     tr.summary['plan_fallbacks'] = nominal.planner.fallbacks   # plans on the plain inflation
+    # steps whose row was left out by the ProgressGuard, and how often it cut in
+    tr.summary['progress_held_fraction'] = held_for_progress / max(len(tr.h_s), 1)
+    tr.summary['progress_stalls'] = guard.stalls
     if method == 'ours':
         tr.summary['perception_model'] = model_kw.get('model', 'exact')
     if progress:

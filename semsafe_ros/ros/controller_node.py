@@ -74,6 +74,13 @@ class CbfControllerNode(Node):
         P['perception_min_h_s'] = declare(self, 'perception_min_h_s', 0.15, 'the perception '
                                           'row is used only while h_s is at least this [m]',
                                           -1e6, 1e6)
+        P['progress_window'] = declare(self, 'progress_window', 5.0, 'leave the perception '
+                                       'row out when the robot moved less than '
+                                       'progress_min in this long [s] (0: never)', 0.0, 600.0)
+        P['progress_min'] = declare(self, 'progress_min', 0.1, 'progress that keeps the '
+                                    'perception row [m]', 0.0, 100.0)
+        P['progress_hold'] = declare(self, 'progress_hold', 5.0, 'how long the perception '
+                                     'row stays out after a stall [s]', 0.0, 600.0)
         P['lookahead'] = declare(self, 'lookahead', 0.3, 'pure-pursuit lookahead [m]', 0.01,
                                  10.0)
         P['v_des'] = declare(self, 'v_des', 0.5, 'cruise speed [m/s]', 0.0, 50.0)
@@ -100,6 +107,9 @@ class CbfControllerNode(Node):
             perception_min_h_s=P['perception_min_h_s']))
         self.pursuit = PurePursuit(lookahead=P['lookahead'], v_des=P['v_des'],
                                    goal_tolerance=P['goal_tolerance'])
+        from ..control.progress import ProgressGuard, ProgressParams
+        self.progress = ProgressGuard(ProgressParams(P['progress_window'], P['progress_min'],
+                                                     P['progress_hold']))
         self.period = period
 
         self.odom = None        # cv.OdomState
@@ -205,8 +215,13 @@ class CbfControllerNode(Node):
                 [[s.x, s.y, s.z], self.goal[:3]])
             u_ref = self.pursuit(self.dyn, x, path)
         perception = None
+        progressing = self.progress.update(self.get_clock().now().nanoseconds * 1e-9,
+                                           (s.x, s.y))
         if self._p['use_perception'] and b.perception_active:
-            perception = (b.h_p, b.grad_p)
+            if progressing:
+                perception = (b.h_p, b.grad_p)
+            else:   # no progress with the row: the task goes first for a while
+                self.diag.count('perception_progress_holds')
         res = self.qp.step(x, u_ref, safety=(h, g, H), perception=perception)
         if res.stop:
             self.publish_stop(f'controller: {res.status}', res)
