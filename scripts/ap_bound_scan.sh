@@ -7,6 +7,7 @@
 # goal-time ratio any perception method can reach there: the 30% needs it <= 0.7.
 #
 #   bash scripts/ap_bound_scan.sh [OUT_DIR] [NAME ...]     (default runs/ap-bound, every setting)
+#   KINDS=room,corridor,office,hall bash scripts/ap_bound_scan.sh ...   (other scene kinds)
 #
 # About 2-3 min per setting with 2 workers on the 2-core machine; the trials are deterministic.
 set -euo pipefail
@@ -42,7 +43,9 @@ for name in "${ORDER[@]}"; do
   [ -n "${SETS[$name]+x}" ] || { echo "unknown setting $name (${ORDER[*]})" >&2; exit 2; }
   t0=$(date +%s)
   # shellcheck disable=SC2086
+  # the three kinds of the documented scan (the hall kind came later: KINDS=... to add it)
   .venv/bin/semsafe experiment active-perception --workers 2 --set seeds=3 \
+      --set "kinds=${KINDS:-room,corridor,office}" \
       --set methods=ours,safety-only,known-map ${SETS[$name]} --out "$OUT/$name" \
       > "$OUT/$name.log" 2>&1
   echo "== $name (${SETS[$name]:-defaults}), $(( $(date +%s) - t0 )) s"
