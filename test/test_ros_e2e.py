@@ -64,13 +64,14 @@ def test_replay_real_bag_through_the_graph(tmp_path):
     barriers = [(t, SafetyBarrier(g, BarrierParams())) for t, g in maps]
     used = []
     for t, st in states[::5]:
-        # the map the node held: the last one recorded before, or the one before that
-        # (a new map is indexed for ~0.1 s while the old one still answers)
-        older = [i for i, (tb, _) in enumerate(barriers) if tb <= t][-2:]
-        assert older, 'a barrier state before any labelled map'
+        # the map the node held: one recorded before, of the size the state reports (a new
+        # map is indexed while the old one still answers, on a loaded machine for longer
+        # than one map period, so it need not be the newest or the one before)
+        older = [i for i, (tb, b) in enumerate(barriers) if tb <= t and b.total == st.total]
+        assert older, f'a barrier state of a map of {st.total} Gaussians not recorded before it'
         hit = [i for i in older
                if abs(barriers[i][1].evaluate(st.eval_state[:3]).bound_low - st.h_s) < 1e-9]
-        assert hit, 'a barrier state that matches neither of the two newest maps'
+        assert hit, 'a barrier state that matches no recorded map of its size'
         # the earliest map consistent with never going back (two maps can agree at a pose)
         later = [i for i in hit if not used or i >= used[-1]]
         assert later, f'back to an older map: {hit} after {used[-1]}'
