@@ -47,11 +47,7 @@ def doorway(scene):
 def main():
     from semsafe_ros.cli.experiment import parse_overrides
     from semsafe_ros.control.planner import AStarPlanner, path_length
-    from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
-    from semsafe_ros.render.camera import PinholeCamera
     from semsafe_ros.sim.scenes import WALL_T, make_scene
-    from semsafe_ros.sim.sensors import CameraMount, DepthNoise
-    from semsafe_ros.sim.world import WorldConfig, build_world
 
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('seed', type=int, help='hall scene seed')
@@ -64,20 +60,9 @@ def main():
     xp, (y0, y1) = doorway(scene)
     yc = 0.5 * (y0 + y1)
     prior, _ = ap.start_map(scene, s, 'safety-only', a.seed)
-    intr = ap.camera_intrinsics(s)
-    mount = CameraMount(pitch=math.radians(s.camera_pitch_deg))
-    cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=a.seed,
-                      noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
-                                       max_range=s.max_range))
-    world = build_world(scene, 'unicycle', height=s.height, robot_radius=s.robot_radius,
-                        config=cfg, v_max=s.v_des)
+    world, cam, mount, fusion, maps = ap.sensing(scene, s, prior, a.seed)
     world.x[:3] = [xp - a.distance, yc, 0.0]
-    cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
-                                         max_depth=s.max_range, torch_threads=1),
-                            noise=ap.information_noise(s.info_noise_scale))
-    fusion.load_prior(prior)
-    maps = ap._Maps(s, (scene.bounds[0], scene.bounds[1]))
+    intr = ap.camera_intrinsics(s)
     astar = AStarPlanner(maps.grid)
     start = np.array([xp - a.distance, yc])
     probes = np.array([[xp + dx, yc, s.height] for dx in (-0.3, 0.0, 0.3)])

@@ -101,11 +101,8 @@ def test_risk_inflation_follows_the_uncertainty(room):
 def test_plain_path_goes_where_only_uncertainty_blocks(room):
     """Uninformed Gaussians narrowing a gap close it on the risk-aware grid, not on the plain
     inflation: the plan detours, plain_path takes the gap, and the risk grid is left as it was."""
-    from semsafe_ros.control.planner import ReplanningPlanner
+    from semsafe_ros.control.planner import ReplanningPlanner, path_length
     from semsafe_ros.map import GaussianMap
-
-    def path_length(p):
-        return float(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).sum())
     s = ap.Settings()
     maps = ap._Maps(s, (room.bounds[0], room.bounds[1]))
     ys = np.r_[np.arange(0.6, 2.01, 0.05), np.arange(3.2, 4.6, 0.05)]    # a 1.2 m gap at y 2.6

@@ -486,6 +486,29 @@ def _path_ahead(path: Optional[np.ndarray], xy, horizon: float, z: float) -> Opt
     return np.column_stack([P, np.full(len(P), z)])
 
 
+def sensing(scene, s: Settings, prior, seed: int):
+    """(world, camera, mount, fusion, maps) of a trial: the simulated unicycle with its
+    RGB-D camera and depth noise, the mapper with the prior loaded, and the maps derived
+    from it (not yet updated from the mapper's map)."""
+    from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
+    from semsafe_ros.render.camera import PinholeCamera
+    from semsafe_ros.sim.sensors import CameraMount, DepthNoise
+    from semsafe_ros.sim.world import WorldConfig, build_world
+    intr = camera_intrinsics(s)
+    mount = CameraMount(pitch=math.radians(s.camera_pitch_deg))
+    cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=seed,
+                      noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
+                                       max_range=s.max_range))
+    world = build_world(scene, 'unicycle', height=s.height, robot_radius=s.robot_radius,
+                        config=cfg, v_max=s.v_des)
+    cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
+                                         max_depth=s.max_range, torch_threads=1),
+                            noise=information_noise(s.info_noise_scale))
+    fusion.load_prior(prior)
+    return world, cam, mount, fusion, _Maps(s, (scene.bounds[0], scene.bounds[1]))
+
+
 def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> Trial:
     """One closed-loop run of ``method`` in scene (kind, seed)."""
     import torch
@@ -495,13 +518,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     from semsafe_ros.control.planner import ReplanningPlanner
     from semsafe_ros.control.progress import ProgressGuard, ProgressParams
     from semsafe_ros.control.rows import RowGains
-    from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
     from semsafe_ros.perception.caap import CaapField, CaapParams, normalised_uncertainty
     from semsafe_ros.perception.pose import CameraMount as PerceptionMount
-    from semsafe_ros.render.camera import PinholeCamera
     from semsafe_ros.sim.scenes import make_scene
-    from semsafe_ros.sim.sensors import CameraMount, DepthNoise
-    from semsafe_ros.sim.world import WorldConfig, build_world
 
     if method not in ALL_METHODS:
         raise ValueError(f'{NAME}: unknown method {method!r}')
@@ -509,21 +528,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     t_wall = time.perf_counter()
     scene = make_scene(kind, seed)
     prior, dropped = start_map(scene, s, method, seed)
-    intr = camera_intrinsics(s)
-    mount = CameraMount(pitch=math.radians(s.camera_pitch_deg))
-    cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=seed,
-                      noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
-                                       max_range=s.max_range))
-    world = build_world(scene, 'unicycle', height=s.height, robot_radius=s.robot_radius,
-                        config=cfg, v_max=s.v_des)
+    world, cam, mount, fusion, maps = sensing(scene, s, prior, seed)
+    intr, info_noise = camera_intrinsics(s), fusion.noise
     dyn = world.dyn
-    cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    info_noise = information_noise(s.info_noise_scale)
-    fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
-                                         max_depth=s.max_range, torch_threads=1),
-                            noise=info_noise)
-    fusion.load_prior(prior)
-    maps = _Maps(s, (scene.bounds[0], scene.bounds[1]))
     maps.update(fusion.map)
     goal = np.asarray(scene.goal, float)
     nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid,
@@ -570,7 +577,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
     T, P, HS, HP, D, B, U, UR, CL, SG, PMS, MMS = [0.0], [world.pose()], [], [], [], [], [], \
         [], [], [], [], []
     failures, goal_t, row, perception_errors, yielded = 0, math.inf, None, 0, 0
-    guard = ProgressGuard(ProgressParams(s.progress_window, s.progress_min, s.progress_hold))
+    # the methods without a perception row have nothing to yield (window 0: never)
+    guard = ProgressGuard(ProgressParams(s.progress_window if method in PERCEIVING else 0.0,
+                                         s.progress_min, s.progress_hold))
     held_for_progress = 0   # steps whose row was left out for want of progress
     counts = {'empty': 0}   # ours: periods without a row for want of information
     periods = []            # per perception period: a row or not

@@ -80,7 +80,7 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     from semsafe_ros.control.actuation import ackermann_drive
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
     from semsafe_ros.control.nominal import PurePursuit
-    from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid
+    from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, path_length
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     from semsafe_ros.sim.collision import MeshCollision
     from semsafe_ros.sim.world import ActuatorParams, WorldConfig, build_world
@@ -135,11 +135,11 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     res = LoopResult(np.array(T), poses, np.array(hs), np.array(us), np.array(urefs),
                      np.array(clear), {k: np.array(v) for k, v in cls.items()}, path,
                      goal_t is not None, goal_t, world.collided, failures, np.array(ms))
+    length = path_length(poses)
     res.summary = {
         'reached': res.reached, 'goal_time': goal_t if goal_t is not None else math.nan,
-        'path_length': float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))),
-        'mean_speed': float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))
-                            / max(res.t[-1], 1e-9)),
+        'path_length': length,
+        'mean_speed': length / max(res.t[-1], 1e-9),
         'mean_h_s': float(np.mean(res.h_s)), 'min_h_s': float(np.min(res.h_s)),
         'min_clearance': float(np.min(res.clearance)), 'collided': res.collided,
         'qp_failures': failures, 'step_ms_median': float(np.median(res.step_ms)),

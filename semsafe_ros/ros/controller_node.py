@@ -98,6 +98,7 @@ class CbfControllerNode(Node):
         from ..control.cbf_qp import CbfQpController, QpParams
         from ..control.dynamics import Ackermann
         from ..control.nominal import PurePursuit
+        from ..control.progress import ProgressGuard, ProgressParams
         from ..control.rows import RowGains
         self.dyn = Ackermann(wheelbase=P['wheelbase'], v_min=P['v_min'], v_max=P['v_max'],
                              a_max=P['a_max'], a_brake=P['a_brake'], steer_max=P['steer_max'])
@@ -107,7 +108,6 @@ class CbfControllerNode(Node):
             perception_min_h_s=P['perception_min_h_s']))
         self.pursuit = PurePursuit(lookahead=P['lookahead'], v_des=P['v_des'],
                                    goal_tolerance=P['goal_tolerance'])
-        from ..control.progress import ProgressGuard, ProgressParams
         self.progress = ProgressGuard(ProgressParams(P['progress_window'], P['progress_min'],
                                                      P['progress_hold']))
         self.period = period
