@@ -6,7 +6,7 @@ def add_parser(sub):
                        description='Run an experiment of the paper (section IV) in the '
                                    'in-process simulator against its baselines; writes table.md, '
                                    'results.json and PNG figures to --out. Experiments: '
-                                   'safety-table, semantic, ackermann.')
+                                   'safety-table, semantic, ackermann, active-perception.')
     p.add_argument('name', help='experiment name (safety-table, semantic, ackermann, '
                                 'active-perception)')
     p.add_argument('--trials', type=int, default=None,
