@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from semsafe_ros.control.risk_grid import uncertainty_clearance
 from semsafe_ros.experiments import active_perception as ap
 
 
@@ -83,7 +84,7 @@ def main():
             through = r.ok and bool(np.any((np.abs(r.poses[:, 0] - xp) < 0.2)
                                            & (r.poses[:, 1] > y0) & (r.poses[:, 1] < y1)))
             m = maps.gmap.means
-            clr = ap.uncertainty_clearance(maps.gmap, maps.bp)
+            clr = uncertainty_clearance(maps.gmap, maps.bp)
             near = (np.abs(m[:, 0] - xp) < 0.3) & (np.minimum(np.abs(m[:, 1] - y0),
                                                               np.abs(m[:, 1] - y1)) < 0.4)
             face = {'front': near & (m[:, 0] < xp - 0.25 * WALL_T),
@@ -103,7 +104,7 @@ def main():
             fusion.integrate(fr.rgb, fr.depth, cam, fr.T_world_camera)
     # The aperture effect: informed along the normal, the prior's std left in the plane.
     front = face['front'] | face['front>cam']
-    held = front & (clr >= 0.98 * ap.uncertainty_clearance(prior.subset(np.arange(1)), maps.bp)[0])
+    held = front & (clr >= 0.98 * uncertainty_clearance(prior.subset(np.arange(1)), maps.bp)[0])
     if held.any() and maps.gmap.info is not None:
         tr = np.trace(maps.gmap.info[held], axis1=1, axis2=2)
         print(f'front-face Gaussians at the prior largest std after {a.frames} views: '

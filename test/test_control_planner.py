@@ -234,6 +234,27 @@ def test_risk_inflation_wider_for_uncertain_and_round_trip_exact(plant_map):
         OccupancyGrid((-2, -2), (40, 40), GridParams(**base)).add(p, [0.9], clearance=[0.1])
 
 
+def test_clear_risk_opens_only_the_risk_band_until_the_grid_changes():
+    base = dict(resolution=0.1, z_min=-0.5, z_max=0.5, robot_radius=0.2, inflation_margin=0.1)
+    g = OccupancyGrid((-2, -2), (40, 40), GridParams(**base, risk_inflation=True))
+    p = np.array([[0.05, 0.05, 0.0]])
+    g.add(p, [0.9], clearance=[0.44])
+    band = g.risk_band()
+    assert band.any() and not (band & (g.infl_base > 0)).any()
+    assert np.array_equal(g.blocked, (g.infl > 0))
+    v = g.version
+    g.clear_risk(np.ones((g.nx, g.ny), bool))          # everything "checked free"
+    assert g.version > v
+    assert np.array_equal(g.blocked, g.infl_base > 0)   # the plain inflation still blocks
+    with g.plain_inflation():
+        assert np.array_equal(g.blocked, g.infl_base > 0)
+    g.add(np.array([[1.05, 1.05, 0.0]]), [0.9], clearance=[0.44])   # a change: checked again
+    assert g.risk_cleared is None and g.blocked.sum() > (g.infl_base > 0).sum()
+    g.clear_risk(None)
+    assert np.array_equal(g.blocked, g.infl > 0)
+    assert not OccupancyGrid((-2, -2), (40, 40), GridParams(**base)).risk_band().any()
+
+
 def test_risk_inflation_off_is_the_default_grid(plant_map):
     """risk_inflation=False (the default) builds the same grid as before, bit for bit."""
     assert GridParams().risk_inflation is False

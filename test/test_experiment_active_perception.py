@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from semsafe_ros.control.risk_grid import uncertainty_clearance
 from semsafe_ros.experiments import active_perception as ap
 from semsafe_ros.experiments import load
 
@@ -76,7 +77,7 @@ def test_risk_inflation_follows_the_uncertainty(room):
     g = GaussianMap.from_covariances(np.array([[2.05, 2.05, 0.25]]), 1e-6 * np.eye(3)[None],
                                      opacity=np.array([0.9]))
     g.info = np.zeros((1, 3, 3))
-    assert ap.uncertainty_clearance(g, maps.bp)[0] == pytest.approx(
+    assert uncertainty_clearance(g, maps.bp)[0] == pytest.approx(
         c_epsilon(s.epsilon) * s.prior_std, rel=1e-6)
     maps.update(g)
     wide = maps.grid.blocked.sum()
@@ -483,9 +484,9 @@ def test_risk_std_normal_takes_the_informed_direction_of_a_surface(room):
     g.normals = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])   # the second: no normal
     g.invalidate()
     c = c_epsilon(s.epsilon)
-    assert ap.uncertainty_clearance(g, maps.bp, 'max') == pytest.approx([c * s.prior_std] * 2,
+    assert uncertainty_clearance(g, maps.bp, 'max') == pytest.approx([c * s.prior_std] * 2,
                                                                        rel=1e-6)
-    normal = ap.uncertainty_clearance(g, maps.bp, 'normal')
+    normal = uncertainty_clearance(g, maps.bp, 'normal')
     assert normal[0] == pytest.approx(c * 0.01, rel=1e-3)
     assert normal[1] == pytest.approx(c * s.prior_std, rel=1e-6)
     with pytest.raises(ValueError):
@@ -514,3 +515,28 @@ def test_hall_doorway_is_what_the_map_knows_of_it(seed):
             assert path_length(plain) < 1.15 * direct
     assert lengths[ap.KNOWN_MAP] < 1.15 * direct
     assert lengths['safety-only'] > 1.4 * direct
+
+
+def test_barrier_check_opens_risk_cells_the_barrier_clears():
+    """risk_check='barrier': of the cells only the risk radii block, those where the barrier's
+    min_i rho_i at robot height reaches the plain inflation's margin are let through, and
+    nothing else changes."""
+    from semsafe_ros.sim.scenes import make_scene
+    scene = make_scene('office', 0)
+    bounds = (scene.bounds[0], scene.bounds[1])
+    blocked = {}
+    for check in ('none', 'barrier'):
+        s = ap.Settings(risk_check=check)
+        maps = ap._Maps(s, bounds)
+        maps.update(ap.start_map(scene, s, 'safety-only', 0)[0])
+        blocked[check] = maps.grid.blocked.copy()
+    g = maps.grid
+    opened = blocked['none'] & ~blocked['barrier']
+    assert opened.any() and not (blocked['barrier'] & ~blocked['none']).any()
+    assert not (opened & (g.infl_base > 0)).any()
+    ij = np.argwhere(g.risk_band())
+    P = np.column_stack([g.center_of(ij), np.full(len(ij), s.height)])
+    ok = maps.barrier.min_rho(P) >= s.inflation_margin
+    assert np.array_equal(opened[ij[:, 0], ij[:, 1]], ok) and 0 < ok.sum() < len(ok)
+    with pytest.raises(ValueError):
+        ap.Settings(risk_check='nope')

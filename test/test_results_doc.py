@@ -18,11 +18,13 @@ def _run(root, name, cli='', **changes):
 def test_contents_put_todays_defaults_first_and_name_what_differs(tmp_path):
     root = tmp_path / 'runs'
     _run(root, 'a-variant', cli='--set seeds=2', seeds=2)     # sorts first by name
+    _run(root, 'a-two-off', cli='--set seeds=2 --set steps=10', seeds=2, steps=10)
     _run(root, 'b-default')
     docs = tmp_path / 'docs' / 'RESULTS.md'
     text = write_results(root, docs) and docs.read_text()
     contents, _, sections = text.partition('<a id=')
-    assert contents.index('`b-default`') < contents.index('`a-variant`')
+    assert (contents.index('`b-default`') < contents.index('`a-variant`')
+            < contents.index('`a-two-off`'))      # the closer to today's defaults first
     line = next(r for r in contents.splitlines() if '`a-variant`' in r)
     assert 'seeds=2 (now 3)' in line and "today's defaults" not in line
     assert "today's defaults |" in next(r for r in contents.splitlines() if '`b-default`' in r)

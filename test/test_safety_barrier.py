@@ -336,3 +336,21 @@ def test_hessian_mean_is_the_weighted_gaussian_hessian():
             np.testing.assert_allclose(v.hessian, Hm - switch, rtol=1e-6, atol=1e-6)
             assert np.linalg.eigvalsh(v.hessian - v.hessian_mean).max() <= 1e-9
         np.testing.assert_allclose(batch['hessian_mean'][k], Hm, rtol=1e-6, atol=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 300), threshold=st.floats(-0.2, 0.6))
+def test_clear_at_is_min_rho_against_a_threshold(seed, n, threshold):
+    rng = np.random.default_rng(seed)
+    gmap = random_map(rng, n, scale=0.1)
+    bar = SafetyBarrier(gmap, BarrierParams(robot_radius=0.2))
+    P = np.vstack([rng.uniform(-1.5, 1.5, (200, 3)), gmap.means[:3]])   # and on a mean
+    np.testing.assert_array_equal(bar.clear_at(P, threshold), bar.min_rho(P) >= threshold)
+    # after an incremental update that drops rows (dead rows must not count)
+    edited = gmap.copy()
+    drop = rng.random(n) < 0.5
+    edited.opacity_logits[drop] = -10.0
+    edited.invalidate()
+    bar.update(edited, changed=np.nonzero(drop)[0])
+    np.testing.assert_array_equal(bar.clear_at(P, threshold), bar.min_rho(P) >= threshold)
+    assert SafetyBarrier(GaussianMap.empty()).clear_at(P, threshold).all()

@@ -118,6 +118,7 @@ class OccupancyGrid:
                                for k in range(self.n_classes)]
             self.infl_base = np.zeros((self.nx, self.ny), np.int32)
         self.relaxed = False    # risk_inflation: blocked from the plain inflation (infl_base)
+        self.risk_cleared = None   # risk_inflation: band cells a finer check let through
         self._seen_disk = _disk(params.known_radius / self.res)
         self.version = 0
         self._blocked = None
@@ -252,6 +253,7 @@ class OccupancyGrid:
                 self._stamp(derived, np.stack([flipped // self.ny, flipped % self.ny], axis=1), disk, sign)
         self.version += 1
         self._blocked = None
+        self.risk_cleared = None    # checked against the grid before this change
 
     def add(self, means, opacity, clearance=None) -> None:
         """Account for newly added Gaussians (means (N,3), opacity (N,)); ``clearance`` (N,)
@@ -273,6 +275,24 @@ class OccupancyGrid:
         finally:
             self.relaxed = before
 
+    def risk_band(self) -> np.ndarray:
+        """(nx, ny) bool: the cells the risk radii block and the plain inflation leaves free
+        (none without ``risk_inflation``)."""
+        if not self.params.risk_inflation:
+            return np.zeros((self.nx, self.ny), bool)
+        return (self.infl > 0) & (self.infl_base == 0)
+
+    def clear_risk(self, cleared: Optional[np.ndarray]) -> None:
+        """Unblock the cells of the risk band that ``cleared`` ((nx, ny) bool) marks: a finer
+        check than the direction-free radii (the barrier's own clearance there) found them
+        passable. Cells outside the band are not touched: the plain inflation still blocks.
+        Holds until the next call or the next add / remove (None: none cleared)."""
+        if cleared is not None:
+            cleared = np.asarray(cleared, bool) & self.risk_band()
+        self.risk_cleared = cleared
+        self._blocked = None
+        self.version += 1
+
     # --- queries -------------------------------------------------------------------------
     @property
     def blocked(self) -> np.ndarray:
@@ -284,6 +304,8 @@ class OccupancyGrid:
             return b
         if self._blocked is None:
             b = self.infl > 0
+            if self.risk_cleared is not None:
+                b &= ~self.risk_cleared
             if not self.params.unknown_free:
                 b |= self.seen == 0
             self._blocked = b

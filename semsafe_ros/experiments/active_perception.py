@@ -32,8 +32,9 @@ the robot gets near and the safety-only robot is never slowed by it; the default
 one view) is where it is (docs/RESULTS.md has both). With ``risk_inflation``
 (default) the A* grid inflates every obstacle Gaussian by robot_radius +
 ``inflation_margin`` + its AV@R uncertainty term ``c_eps sqrt(lambda_max(Sigma_pos))``
-(:func:`uncertainty_clearance`, rounded up to 0.1 m classes, at most 0.5 m; the
-grid's stamp is replaced after each fused frame), and when that grid has no path
+(:func:`~semsafe_ros.control.risk_grid.uncertainty_clearance`, rounded up to 0.1 m
+classes, at most 0.5 m; the grid's stamp is replaced after each fused frame; with
+``risk_check`` its band is checked against the barrier), and when that grid has no path
 the planner falls back to the plain inflation (``GridParams.risk_fallback``).
 Without it (``--set risk_inflation=false``, the runs before this setting) the path
 near uncertain obstacles can lead to h_s = 0, where pure pursuit and the barrier
@@ -122,6 +123,14 @@ class Settings:
     # prior's in-plane std and its risk inflation never shrinks (scripts/ap_doorway_views.py);
     # the barrier, directional, is not held by it.
     risk_std: str = 'max'
+    # With risk_inflation: the cells that only the risk radii block are checked against the
+    # barrier itself after each fused frame ('barrier': a cell where min_i rho_i at the
+    # robot's height is >= risk_check_margin is let through, i.e. the direction-free radius
+    # is replaced there by the barrier's directional AV@R clearance; RiskGrid); 'none': the
+    # radii alone. Off by default: faster offices, but a 10 s stand-off in corridor 3 and
+    # ours stalls in room 4 (docs/simulator.md, "The hall").
+    risk_check: str = 'none'
+    risk_check_margin: float = 0.2  # [m] = the plain inflation's margin
     # [m] the planner also replans when the map changed and a path this much shorter than
     # the rest of the current one has opened (ReplanningPlanner.shorter_by; 0: off, the
     # runs before this setting): a doorway that observation shows wide enough is taken.
@@ -262,7 +271,9 @@ class Settings:
                 and -90 < self.camera_pitch_deg < 90 and self.gamma_s > 0
                 and 0 < self.known_std < self.prior_std
                 and self.ours_mask_path in ('plan', 'plain') and self.replan_shorter >= 0
-                and self.risk_std in ('max', 'normal') and self.progress_min >= 0
+                and self.risk_std in ('max', 'normal') and self.risk_check in ('none', 'barrier')
+                and math.isfinite(self.risk_check_margin)
+                and self.progress_min >= 0
                 and self.progress_hold >= 0 and math.isfinite(self.progress_window)):
             raise ValueError(f'{NAME}: invalid settings {self}')
 
@@ -416,6 +427,7 @@ class _Maps:
 
     def __init__(self, s: Settings, bounds):
         from semsafe_ros.control.planner import GridParams, OccupancyGrid
+        from semsafe_ros.control.risk_grid import RiskGrid
         from semsafe_ros.map import GaussianMap, PositionUncertainty
         from semsafe_ros.safety.barrier import BarrierParams
         self.s = s
@@ -429,7 +441,9 @@ class _Maps:
         lo, hi = bounds
         self.grid = OccupancyGrid.from_map(GaussianMap.empty(), gp,
                                            bounds=(lo[0], lo[1], hi[0], hi[1]))
-        self._in_grid = None
+        self.risk = RiskGrid(self.grid, self.bp, std=s.risk_std,
+                             check=s.risk_check == 'barrier', height=s.height,
+                             check_margin=s.risk_check_margin)
         self.gmap = None
         self.barrier = None
 
@@ -438,31 +452,7 @@ class _Maps:
         obs = obstacles(gmap)
         self.gmap = obs
         self.barrier = SafetyBarrier(obs, self.bp)
-        if self._in_grid is not None:
-            self.grid.remove(*self._in_grid)
-        self._in_grid = (obs.means.copy(), obs.opacity.copy())
-        if self.s.risk_inflation:
-            self._in_grid += (uncertainty_clearance(obs, self.bp, self.s.risk_std),)
-        self.grid.add(*self._in_grid)
-
-
-def uncertainty_clearance(gmap, bp, std: str = 'max') -> np.ndarray:
-    """(N,) the barrier's AV@R uncertainty term of each Gaussian, direction-free:
-    ``c_eps s`` with Sigma_pos from ``bp.uncertainty`` as the barrier forms it and ``s`` its
-    largest std (``std='max'``: sqrt(lambda_max), the barrier's ``s`` at its largest) or the
-    std along the Gaussian's normal (``'normal'``; the largest for those without one)."""
-    from semsafe_ros.safety.avar import c_epsilon, max_std, sym6
-    if len(gmap) == 0:
-        return np.zeros(0)
-    cov = gmap.position_covariance(bp.uncertainty)
-    s = max_std(sym6(cov))
-    if std == 'normal' and gmap.normals is not None:
-        n = np.asarray(gmap.normals, float)
-        norm = np.linalg.norm(n, axis=1)
-        ok = norm > 0.5
-        u = n[ok] / norm[ok, None]
-        s[ok] = np.sqrt(np.maximum(np.einsum('ni,nij,nj->n', u, cov[ok], u), 0.0))
-    return c_epsilon(bp.epsilon) * s
+        self.risk.update(obs, self.barrier)
 
 
 def plain_path(planner, xy, goal_xy) -> Optional[np.ndarray]:

@@ -450,6 +450,29 @@ class SafetyBarrier:
             order = order[:int(top_k)]
         return st.src[rows[order]].copy(), w[order]
 
+    def clear_at(self, P, threshold: float) -> np.ndarray:
+        """(K,) bool: whether min_i rho_i >= ``threshold`` at each row of P, with the rho of
+        :meth:`min_rho`. rho_i < threshold needs |p - mu_i| < threshold / kappa_i + r +
+        c_eps s_max,i (the row's reach), so only the (point, Gaussian) pairs within reach,
+        found by two KD-trees, are evaluated: for many points against one threshold (an A*
+        grid's cells) several times faster than min_rho's cell index."""
+        from scipy.spatial import cKDTree
+        P = _as_points(P)
+        st = self.index.store
+        alive = np.nonzero(np.isfinite(st.logw))[0]
+        out = np.ones(len(P), bool)
+        if len(alive) == 0 or len(P) == 0:
+            return out
+        reach = max(threshold, 0.0) / st.kappa[alive] + st.rad[alive]
+        pairs = cKDTree(P).sparse_distance_matrix(cKDTree(st.means[:, alive].T),
+                                                  float(reach.max()), output_type='ndarray')
+        q, j = pairs['i'].astype(np.int64), pairs['j'].astype(np.int64)
+        keep = pairs['v'] < reach[j]
+        q, rows = q[keep], alive[j[keep]]
+        if len(q):
+            out[q[self._rho_rows(P, q, rows) < threshold]] = False
+        return out
+
     def min_rho(self, P) -> np.ndarray:
         """Certified min_i rho_i at each row of P (+inf for an empty map)."""
         P = _as_points(P)
