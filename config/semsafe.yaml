@@ -81,6 +81,12 @@ astar_planner:
     padding: 1.0
     max_deviation: 0.5
     shorter_by: 0.0
+    risk_inflation: false      # also inflate by each Gaussian's AV@R uncertainty term
+    epsilon: 0.1               # with risk_inflation: as barrier_node's
+    prior_position_var: 0.0    # with risk_inflation: as barrier_node's
+    risk_step: 0.05
+    risk_max: 0.5
+    risk_check: false          # let through what the barrier's own clearance allows
 
 cbf_controller:
   ros__parameters:

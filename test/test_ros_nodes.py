@@ -325,3 +325,82 @@ def test_labeler_boxes_and_class_images(plant_map, tmp_path):
         assert (out.class_id[~seen] == table.unknown_id).all()
     finally:
         g.close()
+
+
+def test_planner_risk_inflation_keeps_the_path_off_an_uncertain_wall():
+    """astar_planner: a wall of Gaussians without information 0.3 m beside the straight line
+    to the goal. With prior_position_var 0.04 (std 0.2 m) and risk_inflation the path keeps
+    off it by the AV@R term; risk_check lets through what the exact clearance allows (no
+    more than the disks block, no less than the plain inflation)."""
+    from nav_msgs.msg import Path
+    from semsafe_ros.map import GaussianMap
+    from semsafe_ros.ros.planner_node import AStarPlannerNode
+    xs = np.arange(-1.0, 1.0001, 0.05)
+    wall = GaussianMap.from_covariances(np.column_stack([xs, np.full_like(xs, 0.3), 0 * xs]),
+                                        np.broadcast_to(1e-4 * np.eye(3), (len(xs), 3, 3)),
+                                        opacity=np.full(len(xs), 0.9))
+    cloud = cv.map_to_cloud(wall, 0.0, 'map')
+    risk = dict(risk_inflation=True, prior_position_var=0.04)
+    lowest, diag = {}, {}
+    for name, params in (('plain', {}), ('risk', risk), ('checked', dict(risk, risk_check=True))):
+        g = Graph(f'plan_{name}')
+        try:
+            node = g.add(AStarPlannerNode, resolution=0.05, rate_hz=10.0, **params)
+            g.listen('plan', Path, qos=MAP_QOS)
+            g.publish('map/labelled', cloud, qos=MAP_QOS)
+            g.publish('goal_pose', cv.make_pose_stamped(2.0, 0.0, 0.0), qos=MAP_QOS)
+            t0 = time.monotonic()
+            while not g.got['plan'] and time.monotonic() - t0 < 15.0:
+                g.publish('odom', odom_msg(-2.0, 0.0, 0.0, 0.0, 0.0, time.monotonic()))
+                time.sleep(0.05)
+            assert g.got['plan'], f'{name}: no plan'
+            poses = g.got['plan'][-1][1].poses
+            y = np.array([p.pose.position.y for p in poses])
+            x = np.array([p.pose.position.x for p in poses])
+            lowest[name] = y[np.abs(x) <= 1.0].min()
+            diag[name] = dict(node.diag.values)
+        finally:
+            g.close()
+    assert lowest['plain'] > -0.05                  # 0.15 m of plain inflation: straight on
+    assert lowest['risk'] < -0.2                    # 0.15 + 0.4 m (c_eps 0.2 m, 0.05 m steps)
+    assert lowest['risk'] - 1e-9 <= lowest['checked'] < -0.1
+    assert 'risk_cleared_cells' in diag['checked'] and 'risk_cleared_cells' not in diag['risk']
+
+
+@pytest.mark.parametrize('cls_path', [
+    'mapper_node.GaussianMapperNode', 'labeler_node.SemanticLabelerNode',
+    'barrier_node.BarrierNode', 'planner_node.AStarPlannerNode',
+    'controller_node.CbfControllerNode'])
+def test_params_file_lists_every_declared_parameter_at_its_default(cls_path):
+    """config/semsafe.yaml says it has every parameter a node declares, at its default."""
+    import importlib
+    import pathlib
+    import yaml
+    mod, name = cls_path.split('.')
+    cls = getattr(importlib.import_module(f'semsafe_ros.ros.{mod}'), name)
+    doc = yaml.safe_load((pathlib.Path(__file__).resolve().parents[1] / 'config'
+                          / 'semsafe.yaml').read_text())
+
+    def flat(d, pre=''):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f'{pre}{k}.') if isinstance(v, dict) else {pre + k: v})
+        return out
+    in_file = flat(doc[cls.node_name]['ros__parameters'])
+    g = Graph(f'params_{cls.node_name}')
+    try:
+        node = g.add(cls)
+        declared = {k: p.value for k, p in node._parameters.items()   # less rclpy's own
+                    if k not in ('use_sim_time', 'start_type_description_service')}
+    finally:
+        g.close()
+    assert set(in_file) == set(declared), (set(in_file) - set(declared),
+                                           set(declared) - set(in_file))
+    for k, v in declared.items():
+        want = in_file[k]
+        if isinstance(v, float) or isinstance(want, float):
+            assert float(want) == pytest.approx(float(v)), k
+        elif isinstance(v, (list, tuple)) or hasattr(v, 'tolist'):
+            assert list(want) == pytest.approx(list(v)), k
+        else:
+            assert want == v, k

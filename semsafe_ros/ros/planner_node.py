@@ -6,6 +6,13 @@ an :class:`~semsafe_ros.control.planner.OccupancyGrid` projected from the map
 rebuilt when a new map arrives; the planner replans on a new goal, a blocked
 path or when the robot left the path. The plan is transient-local so the
 barrier node and the controller get it whenever they start.
+
+With ``risk_inflation`` the grid also inflates each Gaussian by its AV@R
+uncertainty term (:class:`~semsafe_ros.control.risk_grid.RiskGrid`; Sigma_pos
+from the map's information and ``prior_position_var``, as barrier_node forms
+it, so ``epsilon`` and ``prior_position_var`` should match that node's), and
+with ``risk_check`` lets through the cells only those disks block where the
+barrier's own clearance at the robot's height reaches ``inflation_margin``.
 """
 from __future__ import annotations
 
@@ -53,6 +60,20 @@ class AStarPlannerNode(Node):
         P['shorter_by'] = declare(self, 'shorter_by', 0.0, 'on a map change, take a new path '
                                   'this much shorter than the rest of the current one [m] '
                                   '(0: off)', 0.0, 100.0)
+        P['risk_inflation'] = declare(self, 'risk_inflation', False, 'inflate each Gaussian '
+                                      'also by its AV@R uncertainty term c_eps s (Sigma_pos as '
+                                      'barrier_node forms it)')
+        P['epsilon'] = declare(self, 'epsilon', 0.1, 'AV@R level of the uncertainty term '
+                               '(barrier_node\'s epsilon)', 1e-4, 0.5)
+        P['prior_position_var'] = declare(self, 'prior_position_var', 0.0, 'Sigma_pos of '
+                                          'Gaussians without information [m^2] (barrier_node\'s)',
+                                          0.0, 1.0)
+        P['risk_step'] = declare(self, 'risk_step', 0.05, 'uncertainty terms are rounded up to '
+                                 'multiples of this [m]', 0.001, 1.0)
+        P['risk_max'] = declare(self, 'risk_max', 0.5, 'largest uncertainty term [m]', 0.0, 5.0)
+        P['risk_check'] = declare(self, 'risk_check', False, 'with risk_inflation: let cells '
+                                  'through that only the uncertainty disks block where the '
+                                  'barrier\'s clearance reaches inflation_margin')
         if P['z_max'] < P['z_min']:
             raise ValueError('z_max must be >= z_min')
         self.gmap = None
@@ -94,16 +115,33 @@ class AStarPlannerNode(Node):
 
     def _build_grid(self):
         from ..control.planner import GridParams, OccupancyGrid, ReplanningPlanner
+        from ..control.risk_grid import RiskGrid
+        from ..map.gaussians import GaussianMap, PositionUncertainty
+        from ..safety.barrier import BarrierParams, SafetyBarrier
         P, z = self._p, self.odom.z
         params = GridParams(resolution=P['resolution'], z_min=z + P['z_min'],
                             z_max=z + P['z_max'], opacity_min=P['opacity_min'],
                             robot_radius=P['robot_radius'],
-                            inflation_margin=P['inflation_margin'], padding=P['padding'])
+                            inflation_margin=P['inflation_margin'], padding=P['padding'],
+                            risk_inflation=P['risk_inflation'], risk_step=P['risk_step'],
+                            risk_max=P['risk_max'])
         lo, hi = self.gmap.bounds()
         pts = np.array([[lo[0], lo[1]], [hi[0], hi[1]], [self.odom.x, self.odom.y],
                         self.goal[:2]])
         bounds = (*(pts.min(0) - P['padding']), *(pts.max(0) + P['padding']))
-        self.grid = OccupancyGrid.from_map(self.gmap, params, bounds=bounds)
+        self.grid = OccupancyGrid.from_map(GaussianMap.empty(), params, bounds=bounds)
+        bp = BarrierParams(epsilon=P['epsilon'], robot_radius=P['robot_radius'],
+                           opacity_min=P['opacity_min'],
+                           uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
+        check = P['risk_inflation'] and P['risk_check']
+        barrier = None
+        if check:   # on the grid's obstacles: the height band
+            m = self.gmap.means[:, 2]
+            barrier = SafetyBarrier(self.gmap.subset((m >= params.z_min) & (m <= params.z_max)),
+                                    bp)
+        RiskGrid(self.grid, bp, check=check, height=z).update(self.gmap, barrier)
+        if check:
+            self.diag.set('risk_cleared_cells', int(self.grid.risk_cleared.sum()))
         self.planner = ReplanningPlanner(self.grid, P['max_deviation'], shorter_by=P['shorter_by'])
 
     def replan(self):
