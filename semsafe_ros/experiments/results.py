@@ -73,32 +73,31 @@ def _printed(v) -> str:
     return str(list(v) if isinstance(v, tuple) else v)
 
 
-def differences_from_defaults(experiment: Optional[str], settings: Dict[str, str]) -> Optional[List[str]]:
-    """The settings in which a run differs from ``experiment``'s defaults today: each
-    'name=run value (now default)', then 'predates: names' for settings added since (their
-    defaults may or may not be what the run did; its notes say); [] where it has today's
-    defaults; None where that cannot be told (an unknown experiment, no Settings line)."""
+def compare_to_defaults(experiment: Optional[str], settings: Dict[str, str]):
+    """(changed, newer) of a run against ``experiment``'s defaults today: 'name=run value
+    (now default)' for each setting it has otherwise (or no longer a setting), and the names
+    of the settings added since (their defaults may or may not be what the run did; its notes
+    say). None where that cannot be told (an unknown experiment, no Settings line)."""
     if experiment not in EXPERIMENTS or not settings:
         return None
     defaults = {f.name: _printed(f.default) for f in dataclasses.fields(load(experiment).Settings)
                 if f.default is not dataclasses.MISSING and f.name not in NOT_COMPARED}
-    out = [f'{k}={settings[k]} (now {v})' for k, v in defaults.items()
-           if k in settings and settings[k] != v]
-    out += [f'{k}={v} (no longer a setting)' for k, v in settings.items()
-            if k not in defaults and k not in NOT_COMPARED]
-    newer = [k for k in defaults if k not in settings]
-    if newer:
-        out.append('predates: ' + ', '.join(newer))
-    return out
+    changed = [f'{k}={settings[k]} (now {v})' for k, v in defaults.items()
+               if k in settings and settings[k] != v]
+    changed += [f'{k}={v} (no longer a setting)' for k, v in settings.items()
+                if k not in defaults and k not in NOT_COMPARED]
+    return changed, [k for k in defaults if k not in settings]
 
 
-def _distance(diff: Optional[List[str]]) -> tuple:
-    """How far a run is from today's defaults, for the order: the settings it set otherwise,
-    then the settings added since (unknown: last)."""
-    if diff is None:
-        return (1 << 30, 0)
-    newer = sum(len(d[len('predates: '):].split(', ')) for d in diff if d.startswith('predates: '))
-    return (sum(not d.startswith('predates: ') for d in diff), newer)
+def differences_from_defaults(experiment: Optional[str],
+                              settings: Dict[str, str]) -> Optional[List[str]]:
+    """:func:`compare_to_defaults` as the contents print it: the changed settings, then
+    'predates: names'; [] at today's defaults."""
+    cmp = compare_to_defaults(experiment, settings)
+    if cmp is None:
+        return None
+    changed, newer = cmp
+    return changed + (['predates: ' + ', '.join(newer)] if newer else [])
 
 
 def _contents(entries) -> str:
@@ -138,10 +137,12 @@ def write_results(results_root, docs_path) -> str:
     for p in sections:
         text = p.read_text()
         facts = section_facts(text)
+        cmp = compare_to_defaults(facts['experiment'], facts['settings'])
         diff = differences_from_defaults(facts['experiment'], facts['settings'])
         rank = order.index(facts['experiment']) if facts['experiment'] in order else len(order)
-        entries.append(((rank,) + _distance(diff) + (p.parent.name,), p.parent.name, facts,
-                        diff, text))
+        # the closest to today's defaults first: fewest changed, then fewest added since
+        far = (1 << 30, 0) if cmp is None else (len(cmp[0]), len(cmp[1]))
+        entries.append(((rank,) + far + (p.parent.name,), p.parent.name, facts, diff, text))
     entries.sort(key=lambda e: e[0])
     parts = [HEADER, _contents([(n, f, d) for _, n, f, d, _ in entries])]
     for _, name, _, _, text in entries:
