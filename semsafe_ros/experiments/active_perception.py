@@ -127,9 +127,12 @@ class Settings:
     # barrier itself after each fused frame ('barrier': a cell where min_i rho_i at the
     # robot's height is >= risk_check_margin is let through, i.e. the direction-free radius
     # is replaced there by the barrier's directional AV@R clearance; RiskGrid); 'none': the
-    # radii alone. Off by default: faster offices, but a 10 s stand-off in corridor 3 and
-    # ours stalls in room 4 (docs/simulator.md, "The hall").
-    risk_check: str = 'none'
+    # radii alone (the runs before this setting). Default 'barrier' since the run of
+    # 2026-12-22 (docs/simulator.md, "The hall"): against 'none', 59 of the 60 compared runs
+    # reach the goal (56), the offices' median for safety-only is 27.9 s (32.9), and no
+    # trial is more than 0.4 s slower but safety-only's corridor 3 (25.6 -> 35.0 s, a
+    # stand-off).
+    risk_check: str = 'barrier'
     risk_check_margin: float = 0.2  # [m] = the plain inflation's margin
     # [m] the planner also replans when the map changed and a path this much shorter than
     # the rest of the current one has opened (ReplanningPlanner.shorter_by; 0: off, the

@@ -120,7 +120,7 @@ def write_results(results_root, docs_path) -> str:
     ``partial.md``) into ``docs/results/<name>/section.md``, then assemble ``docs_path``
     from all the sections there: a contents table, then the sections, by experiment in
     the order of EXPERIMENTS, the runs at today's default settings first, then by how many
-    settings differ and how many were added since, then by name.
+    settings differ or were added since, then by name.
     Runs are machine-local (runs/ is not committed); the sections are, so a run absent
     from this checkout keeps its section. A run is retired by removing its
     ``docs/results/<name>/`` folder."""
@@ -140,8 +140,8 @@ def write_results(results_root, docs_path) -> str:
         cmp = compare_to_defaults(facts['experiment'], facts['settings'])
         diff = differences_from_defaults(facts['experiment'], facts['settings'])
         rank = order.index(facts['experiment']) if facts['experiment'] in order else len(order)
-        # the closest to today's defaults first: fewest changed, then fewest added since
-        far = (1 << 30, 0) if cmp is None else (len(cmp[0]), len(cmp[1]))
+        # the closest to today's defaults first: fewest settings changed or added since
+        far = (1 << 30, 0) if cmp is None else (len(cmp[0]) + len(cmp[1]), len(cmp[0]))
         entries.append(((rank,) + far + (p.parent.name,), p.parent.name, facts, diff, text))
     entries.sort(key=lambda e: e[0])
     parts = [HEADER, _contents([(n, f, d) for _, n, f, d, _ in entries])]
