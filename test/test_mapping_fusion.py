@@ -225,3 +225,30 @@ def test_pipelined_information_equals_in_line(with_prior):
     np.testing.assert_array_equal(a.means, b.means)
     assert np.trace(a.info, axis1=1, axis2=2).min() > 0
     np.testing.assert_allclose(b.info, a.info, rtol=1e-9, atol=1e-12 * np.abs(a.info).max())
+
+
+def test_tangent_position_std_bounds_sigma_pos_in_the_surface_only():
+    """tangent_position_std: a fused Gaussian's exported information gains 1/std^2 along its
+    tangents, so its in-plane std is at most that; along the normal nothing changes, and the
+    accumulated state (what views add to) is untouched."""
+    poses = [wall_view(2.5), wall_view(2.5)]
+    plain = fuse(ROOM, poses, information=True, info_width=80, info_height=60)
+    tang = fuse(ROOM, poses, information=True, info_width=80, info_height=60,
+                tangent_position_std=0.015)
+    a, b = plain.map, tang.map
+    np.testing.assert_array_equal(a.means, b.means)
+    model = PositionUncertainty(reg=16.0)            # the prior std 0.25 m of the experiment
+    n = b.normals
+    tang_proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+    np.testing.assert_allclose(b.info - a.info, tang_proj / 0.015 ** 2, rtol=1e-12)
+    cov_a, cov_b = a.position_covariance(model), b.position_covariance(model)
+    t1 = np.cross(n, np.array([0.0, 0.0, 1.0]))
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    along = lambda c, u: np.einsum('ni,nij,nj->n', u, c, u)   # noqa: E731
+    assert (np.sqrt(along(cov_b, t1)) <= 0.015 + 1e-12).all()
+    assert np.median(np.sqrt(along(cov_a, t1))) > 2 * 0.015   # views alone: wider in-plane
+    # along the normal it only adds information (the views' H couples normal and tangents)
+    assert (along(cov_b, n) <= along(cov_a, n) * (1 + 1e-9)).all()
+    np.testing.assert_array_equal(tang.s['info'], plain.s['info'])
+    with pytest.raises(ValueError, match='tangent_position_std'):
+        FusionParams(tangent_position_std=-1.0)

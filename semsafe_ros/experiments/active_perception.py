@@ -148,6 +148,8 @@ class Settings:
     width: int = 160                 # camera image (fx = 131.25: 62 deg horizontal FOV)
     height_px: int = 120
     voxel_size: float = 0.05
+    # [m] FusionParams.tangent_position_std of the mapper (0: off, the runs before it)
+    tangent_position_std: float = 0.0
     max_range: float = 4.0
     hfov_deg: float = 0.0            # horizontal FOV [deg]; 0: fx = 131.25 px at 160 px (62.7 deg)
     # [deg] camera pitch, down positive (sim CameraMount.pitch; the perception utility's mount
@@ -496,7 +498,8 @@ def sensing(scene, s: Settings, prior, seed: int):
                         config=cfg, v_max=s.v_des)
     cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
     fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
-                                         max_depth=s.max_range, torch_threads=1),
+                                         max_depth=s.max_range, torch_threads=1,
+                                         tangent_position_std=s.tangent_position_std),
                             noise=information_noise(s.info_noise_scale))
     fusion.load_prior(prior)
     return world, cam, mount, fusion, _Maps(s, (scene.bounds[0], scene.bounds[1]))

@@ -75,6 +75,12 @@ class FusionParams:
     min_thickness: float = 5e-4       # [m]
     max_gaussians: int = 500_000      # budget: weakest fused Gaussians are dropped beyond it
     min_observations: int = 2         # a fused Gaussian joins the map once seen in this many frames
+    # [m] > 0: a fused Gaussian's exported information also has 1 / std^2 along its two
+    # tangents. Its mean is the centroid of the points binned into its voxel, so its position
+    # in the surface is known to about the voxel (0.29 v for a filled one) whatever the views'
+    # Fisher information says: a view informs a surface point along its normal only.
+    # 0: off (H_i from the views alone, DESIGN.md section 4).
+    tangent_position_std: float = 0.0
     # Position information H_i from the shared information model, every integrated view.
     information: bool = True
     info_width: int = 80              # render resolution of the information model
@@ -101,6 +107,8 @@ class FusionParams:
                              f'{self.max_depth}')
         if self.max_gaussians < 1:
             raise ValueError('max_gaussians must be >= 1')
+        if not self.tangent_position_std >= 0:
+            raise ValueError(f'tangent_position_std must be >= 0, got {self.tangent_position_std}')
 
     def sigma_z(self, z):
         return self.depth_sigma0 + self.depth_sigma2 * np.square(z)
@@ -587,12 +595,15 @@ class GaussianFusion:
         s2 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var2), foot), 1e-4, cap)
         s3 = np.maximum(p.thickness_ratio * np.minimum(s1, s2), p.min_thickness)
         Rm = np.stack([e1, e2, nrm], axis=2)  # columns: tangent, tangent, normal (right-handed)
+        info = s['info'].copy() if 'info' in s else np.zeros((n, 3, 3))
+        if 'info' in s and p.tangent_position_std > 0:
+            tang = np.eye(3)[None] - nrm[:, :, None] * nrm[:, None, :]
+            info += tang / p.tangent_position_std ** 2
         return GaussianMap(means=s['mean'].copy(), quats=rotmat_to_quat(Rm),
                            log_scales=np.log(np.stack([s1, s2, s3], 1)),
                            opacity_logits=s['lo'].copy(),
                            f_dc=(np.clip(s['rgb'], 0, 1) - 0.5) / SH_C0,
-                           normals=nrm,
-                           info=s['info'].copy() if 'info' in s else np.zeros((n, 3, 3)))
+                           normals=nrm, info=info)
 
 
 def map_sequence(seq, camera, params: Optional[FusionParams] = None, stride: int = 1, skip=None,
