@@ -19,6 +19,7 @@ gaussian_mapper:
     max_gaussians: 500000
     information: true
     information_every: 10
+    tangent_position_std: 0.0   # > 0: bound on a fused Gaussian's in-plane position std
     prior_map: ''
     save_path: gaussian_map.ply
     refine:                # photometric refinement (semsafe_ros.mapping.refine)

@@ -148,8 +148,14 @@ class Settings:
     width: int = 160                 # camera image (fx = 131.25: 62 deg horizontal FOV)
     height_px: int = 120
     voxel_size: float = 0.05
-    # [m] FusionParams.tangent_position_std of the mapper (0: off, the runs before it)
-    tangent_position_std: float = 0.0
+    # [m] FusionParams.tangent_position_std of the mapper: a fused Gaussian's in-plane std is
+    # at most this (its mean is the centroid of the points binned into its voxel; 0.015 =
+    # 0.29 x the 5 cm voxel, the std of a filled voxel's points). 0: the views' Fisher
+    # information alone, which informs a surface along its normal only and left every fused
+    # wall Gaussian at the prior's 0.25 m in-plane (the runs before 2026-12-22). With it and
+    # risk_check every method reaches all 20 goals at the known map's median times
+    # (docs/simulator.md, "The hall").
+    tangent_position_std: float = 0.015
     max_range: float = 4.0
     hfov_deg: float = 0.0            # horizontal FOV [deg]; 0: fx = 131.25 px at 160 px (62.7 deg)
     # [deg] camera pitch, down positive (sim CameraMount.pitch; the perception utility's mount
@@ -178,7 +184,10 @@ class Settings:
     # Perception.
     perception_every: int = 3        # perception row evaluated every k-th step, held between
     horizon: float = 3.0             # [m] of the A* path ahead in the trajectory mask
-    info_threshold: float = 0.2      # I_c (ours)
+    # I_c (ours). 0.05 (was 0.2), the barrier node's perception.info_threshold, since
+    # tangent_position_std: with in-plane uncertainty bounded, a view promises less I over
+    # the mask and at 0.2 ours' median mean h_p was -0.14 (0.016 at 0.05, goal times equal).
+    info_threshold: float = 0.05
     perception_model: str = 'auto'   # PerceptionParams.model: 'auto' = 'footprint' if present
     gradient: str = 'auto'           # PerceptionParams.gradient ('auto': the model's default)
     # CAAP: d h_p / d(x, y) through n too (True), or n as the step's given reference

@@ -76,6 +76,9 @@ class GaussianMapperNode(Node):
                                      100_000_000)
         P['information'] = declare(self, 'information', True, 'accumulate the position '
                                    'information H_i of every Gaussian')
+        P['tangent_position_std'] = declare(self, 'tangent_position_std', 0.0, 'bound on a '
+                                            'fused Gaussian\'s in-plane position std [m] '
+                                            '(0: the views\' information alone)', 0.0, 1.0)
         P['information_every'] = declare(self, 'information_every', 10, 'accumulate H_i on '
                                          'every k-th fused frame (about 3x the cost of a fusion '
                                          'step on 2 CPU cores, docs/BENCHMARKS.md)', 1, 10000)
@@ -99,7 +102,7 @@ class GaussianMapperNode(Node):
             voxel_size=P['voxel_size'], pixel_stride=P['pixel_stride'],
             min_depth=P['min_depth'], max_depth=P['max_depth'],
             depth_scale=P['depth_scale'], max_gaussians=P['max_gaussians'],
-            information=P['information']))
+            information=P['information'], tangent_position_std=P['tangent_position_std']))
         if P['prior_map']:
             from ..map.ply import read_ply
             if not os.path.isfile(P['prior_map']):
