@@ -69,7 +69,7 @@ class RiskGrid:
                  check: bool = False, height: float = 0.0,
                  check_margin: Optional[float] = None):
         self.grid = grid
-        self.params = barrier_params
+        self.barrier_params = barrier_params
         self.std = std
         self.check = bool(check)
         self.height = float(height)
@@ -83,7 +83,7 @@ class RiskGrid:
             g.remove(*self._added)
         self._added = (gmap.means.copy(), gmap.opacity.copy())
         if g.params.risk_inflation:
-            self._added += (uncertainty_clearance(gmap, self.params, self.std),)
+            self._added += (uncertainty_clearance(gmap, self.barrier_params, self.std),)
         g.add(*self._added)
         if g.params.risk_inflation and self.check and barrier is not None:
             g.clear_risk(barrier_cleared(g, barrier, self.height, self.check_margin))

@@ -93,7 +93,10 @@ def differences_from_defaults(experiment: Optional[str],
                               settings: Dict[str, str]) -> Optional[List[str]]:
     """:func:`compare_to_defaults` as the contents print it: the changed settings, then
     'predates: names'; [] at today's defaults."""
-    cmp = compare_to_defaults(experiment, settings)
+    return _as_listed(compare_to_defaults(experiment, settings))
+
+
+def _as_listed(cmp) -> Optional[List[str]]:
     if cmp is None:
         return None
     changed, newer = cmp
@@ -138,7 +141,7 @@ def write_results(results_root, docs_path) -> str:
         text = p.read_text()
         facts = section_facts(text)
         cmp = compare_to_defaults(facts['experiment'], facts['settings'])
-        diff = differences_from_defaults(facts['experiment'], facts['settings'])
+        diff = _as_listed(cmp)
         rank = order.index(facts['experiment']) if facts['experiment'] in order else len(order)
         # the closest to today's defaults first: fewest settings changed or added since
         far = (1 << 30, 0) if cmp is None else (len(cmp[0]) + len(cmp[1]), len(cmp[0]))
