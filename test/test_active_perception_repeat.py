@@ -1,18 +1,11 @@
 """scripts/active_perception_repeat.py: trials in one process, with --set overrides."""
-import importlib.util
-import pathlib
-
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from script_module import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location('active_perception_repeat',
-                                                  ROOT / 'scripts' / 'active_perception_repeat.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script('active_perception_repeat')
 
 
 def test_repeat_is_deterministic_and_takes_overrides(capsys):

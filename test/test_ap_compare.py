@@ -1,19 +1,14 @@
 """scripts/ap_compare.py: per-run ratios and safety-only's headroom."""
-import importlib.util
 import json
 import math
-import pathlib
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from script_module import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location('ap_compare', ROOT / 'scripts' / 'ap_compare.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script('ap_compare')
 
 
 def _r(kind, seed, method, t, length=10.0):

@@ -1,19 +1,13 @@
 """scripts/ap_doorway_views.py: the hall's doorway found, and views from in front of it fused."""
-import importlib.util
-import pathlib
 import sys
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from script_module import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location('ap_doorway_views',
-                                                  ROOT / 'scripts' / 'ap_doorway_views.py')
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script('ap_doorway_views')
 
 
 @pytest.mark.parametrize('seed', [0, 2])
