@@ -95,8 +95,10 @@ cbf_controller:
     trigger: timer
     output: ackermann
     frame_id: base_link
+    map_frame: map             # barrier state, goal and plan in another frame are refused
     odom_timeout: 0.25
     barrier_timeout: 0.3
+    max_extrapolation: 0.5     # stop when the state was evaluated farther than this away [m]
     use_perception: true
     wheelbase: 0.33
     v_min: -0.3

@@ -8,6 +8,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from semsafe_ros.control.planner import (AStarPlanner, GridParams, OccupancyGrid,
                                          ReplanningPlanner, path_length, remaining_length)
+from semsafe_ros.map.gaussians import GaussianMap
 
 
 def wall(x, y0, y1, z=0.0, n=200):
@@ -297,3 +298,12 @@ def test_risk_fallback_plans_on_the_plain_inflation():
     rp = ReplanningPlanner(plain)
     assert rp.update(np.array([-1.5, 0.0]), np.array([1.5, 0.0])) is not None
     assert rp.fallbacks == 0 and not rp.last.relaxed
+
+
+def test_grid_larger_than_max_cells_is_refused_before_allocating():
+    with pytest.raises(ValueError, match='exceeds max_cells'):
+        OccupancyGrid.from_map(GaussianMap.empty(), GridParams(resolution=0.1),
+                               bounds=(0.0, 0.0, 1e5, 1e5))   # 1e12 cells, 4 TB per count grid
+    g = OccupancyGrid.from_map(GaussianMap.empty(), GridParams(resolution=0.1, max_cells=10_000),
+                               bounds=(0.0, 0.0, 10.0, 10.0))
+    assert (g.nx, g.ny) == (100, 100)

@@ -43,6 +43,7 @@ def test_changed_rows(plant_map):
     nok = base.copy()
     nok.kappa = None
     assert changed_rows(base, nok) is None  # a field appeared or vanished
+    assert changed_rows(base.subset(np.arange(0)), base) is None  # from an empty map: build
 
 
 def test_update_matches_rebuild_and_shrink_rebuilds(plant_map):

@@ -75,6 +75,29 @@ def test_camera_info_round_trip_and_checks():
     msg.k[0] = float('nan')
     with pytest.raises(ValueError, match='finite'):
         cv.camera_info_to_model(msg)
+    # finite and positive, but not a camera: points would land kilometres away
+    for i, v, what in ((0, 1e-300, 'focal'), (4, 1e-6, 'focal'), (0, 1e9, 'focal'),
+                       (2, 1e300, 'principal point'), (5, -1e4, 'principal point')):
+        msg = cv.make_camera_info(model)
+        msg.k[i] = v
+        with pytest.raises(ValueError, match=what):
+            cv.camera_info_to_model(msg)
+
+
+@pytest.mark.parametrize('coord', [2e6, -1e200])
+def test_poses_far_from_the_origin_are_refused(coord):
+    T = np.eye(4)
+    T[0, 3] = coord
+    with pytest.raises(ValueError, match='beyond'):
+        cv.odometry_to_state(cv.make_odometry(T, 0.0, 0.0, 0.0))
+    goal = cv.PoseStamped()
+    goal.pose.position.y = coord
+    with pytest.raises(ValueError, match='beyond'):
+        cv.pose_to_xyz_yaw(goal)
+    with pytest.raises(ValueError, match='beyond'):
+        cv.path_to_array(cv.array_to_path(np.array([[0.0, 0, 0], [coord, 0, 0]]), 0.0))
+    T[0, 3] = 9e5   # within 1000 km: still a pose
+    assert cv.odometry_to_state(cv.make_odometry(T, 0.0, 0.0, 0.0)).x == 9e5
 
 
 def test_odometry_state_and_yaw():
@@ -110,9 +133,11 @@ def test_map_cloud_round_trip(plant_map):
     np.testing.assert_allclose(back.means, sub.means, atol=1e-6)
     np.testing.assert_allclose(back.kappa, sub.kappa, rtol=1e-6)
     np.testing.assert_array_equal(back.class_id, sub.class_id)
-    msg.fields = [f for f in msg.fields if f.name != 'opacity']
-    with pytest.raises(ValueError, match='missing fields'):
-        cv.cloud_to_map(msg)
+    fields = list(msg.fields)
+    for gone in ('opacity', 'f_dc_1', 'rot_3', 'scale_2'):   # any Gaussian field, not only the first
+        msg.fields = [f for f in fields if f.name != gone]
+        with pytest.raises(ValueError, match=f'missing fields.*{gone}'):
+            cv.cloud_to_map(msg)
 
 
 def _state(**kw):

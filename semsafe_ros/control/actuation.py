@@ -33,6 +33,11 @@ class DriveCommand:
     steering_angle_velocity: float
     jerk: float = 0.0
 
+    @property
+    def finite(self) -> bool:
+        return all(math.isfinite(v) for v in (self.speed, self.acceleration,
+                                              self.steering_angle, self.steering_angle_velocity))
+
 
 @dataclass
 class TwistCommand:

@@ -68,9 +68,12 @@ class GridParams:
     # inflation leaves it free; with no risk path, ReplanningPlanner plans on the plain
     # inflation (and goes back to the risk grid once it has a path).
     risk_fallback: bool = True
+    # A bound on the grid's size: a goal or map point far off (a typo, a wrong frame) would
+    # otherwise ask for terabytes. 16M cells is 200 x 200 m at 5 cm, ~64 MB per count grid.
+    max_cells: int = 16_000_000
 
     def __post_init__(self):
-        if not (self.resolution > 0 and self.robot_radius >= 0 and self.inflation_margin >= 0
+        if not (self.resolution > 0 and self.max_cells >= 1 and self.robot_radius >= 0 and self.inflation_margin >= 0
                 and self.known_radius >= 0 and self.padding >= 0 and self.z_min <= self.z_max
                 and self.risk_step > 0 and self.risk_max >= 0):
             raise ValueError(f'invalid GridParams {self}')
@@ -105,6 +108,10 @@ class OccupancyGrid:
         self.nx, self.ny = int(shape[0]), int(shape[1])
         if self.nx < 1 or self.ny < 1:
             raise ValueError(f'grid shape must be positive, got {shape}')
+        if self.nx * self.ny > params.max_cells:
+            raise ValueError(f'a {self.nx} x {self.ny} grid ({self.nx * self.res:.0f} x '
+                             f'{self.ny * self.res:.0f} m at {self.res} m) exceeds max_cells '
+                             f'{params.max_cells}: is the goal or the map in the right frame?')
         self.occ = np.zeros((self.nx, self.ny), np.int32)
         self.infl = np.zeros((self.nx, self.ny), np.int32)
         self.seen_n = np.zeros((self.nx, self.ny), np.int32)   # Gaussians per cell (any)

@@ -12,7 +12,7 @@ from typing import List
 import numpy as np
 
 from .gaussians import GaussianMap
-from .ply import _map_from_columns, to_structured
+from .ply import REQUIRED_FIELDS, _map_from_columns, to_structured
 
 # sensor_msgs/PointField datatype constants
 POINTFIELD_DTYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
@@ -71,8 +71,7 @@ def decode_cloud(fields: List[CloudField], point_step: int, width: int, height: 
     except ValueError as e:
         raise ValueError(f'PointCloud2 field layout is invalid: {e}') from None
     arr = np.frombuffer(buf, dtype=dtype, count=n) if n else np.zeros(0, dtype=dtype)
-    required = ['x', 'y', 'z', 'f_dc_0', 'opacity', 'scale_0', 'rot_0']
-    missing = [k for k in required if k not in names]
+    missing = [k for k in REQUIRED_FIELDS if k not in names]
     if missing:
         raise ValueError(f'PointCloud2 is not a Gaussian map: missing fields {missing}')
     return _map_from_columns({k: arr[k] for k in names}, 'PointCloud2')

@@ -24,7 +24,7 @@ _PLY_TYPES = {
     'int': 'i4', 'int32': 'i4', 'uint': 'u4', 'uint32': 'u4',
     'float': 'f4', 'float32': 'f4', 'double': 'f8', 'float64': 'f8',
 }
-_REQUIRED = ['x', 'y', 'z', 'f_dc_0', 'f_dc_1', 'f_dc_2', 'opacity',
+REQUIRED_FIELDS = ['x', 'y', 'z', 'f_dc_0', 'f_dc_1', 'f_dc_2', 'opacity',
              'scale_0', 'scale_1', 'scale_2', 'rot_0', 'rot_1', 'rot_2', 'rot_3']
 
 
@@ -84,7 +84,7 @@ def read_ply(path: str) -> GaussianMap:
     with open(path, 'rb') as f:
         fmt, count, props, offset = _parse_header(f, path)
         names = [p[0] for p in props]
-        missing = [n for n in _REQUIRED if n not in names]
+        missing = [n for n in REQUIRED_FIELDS if n not in names]
         if missing:
             raise PlyError(f'{path}: missing required fields {missing}')
         if fmt == 'ascii':

@@ -99,7 +99,13 @@ class ClassTable:
         if not os.path.isfile(path):
             raise FileNotFoundError(f'class table {path!r} not found')
         with open(path) as f:
-            d = yaml.safe_load(f)
+            try:
+                d = yaml.safe_load(f)
+            except yaml.YAMLError as e:   # one line that says where, not a parser traceback
+                mark = getattr(e, 'problem_mark', None)
+                where = f' (line {mark.line + 1}, column {mark.column + 1})' if mark else ''
+                raise ValueError(f'{path}: not valid YAML{where}: '
+                                 f'{getattr(e, "problem", None) or e}') from None
         if not isinstance(d, dict):
             raise ValueError(f'{path}: expected a mapping with a "classes" list')
         return cls.from_dict(d, path)

@@ -219,9 +219,7 @@ class BarrierNode(Node):
         old_map, old_barrier, _ = self.current
         try:
             gmap = cv.cloud_to_map(msg)
-            if msg.header.frame_id and msg.header.frame_id != self._p['frame_id']:
-                raise ValueError(f'map frame {msg.header.frame_id!r} is not '
-                                 f'{self._p["frame_id"]!r}')
+            cv.check_frame('map', msg, self._p['frame_id'])
             gmap.validate()
             if self._p['ground_z'] > -1000.0:
                 gmap = gmap.subset(np.nonzero(gmap.means[:, 2] >= self._p['ground_z'])[0])
@@ -285,6 +283,7 @@ class BarrierNode(Node):
 
     def on_plan(self, msg: Path):
         try:
+            cv.check_frame('plan', msg, self._p['frame_id'])
             pts = cv.path_to_array(msg)
         except ValueError as e:
             self.log('warn', 'plan', f'plan rejected: {e}')
@@ -306,8 +305,12 @@ class BarrierNode(Node):
             self.log('warn', 'nomap', 'odometry but no labelled map yet: no barrier state sent '
                      '(the controller holds the robot)')
             return
-        p = s.position
-        v = barrier.evaluate(p)
+        try:
+            v = barrier.evaluate(s.position)
+        except ValueError as e:   # no state sent: the controller's watchdog stops the robot
+            self.diag.count('evaluations_failed')
+            self.log('error', 'evaluate', f'barrier not evaluated at this odometry: {e}')
+            return
         cap = self._p['h_cap']
         bl, bh = min(v.bound_low, cap), min(v.bound_high, cap)
         h_s = bl  # the certified lower bound is what the controller must respect

@@ -1,6 +1,7 @@
 """What every semsafe node shares: QoS profiles, declared parameters, diagnostics, staleness."""
 from __future__ import annotations
 
+import bisect
 import collections
 import math
 import time
@@ -34,11 +35,13 @@ _PTYPE = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEG
 
 
 def declare(node, name: str, default, description: str, lo=None, hi=None,
-            read_only: bool = False):
+            read_only: bool = True):
     """Declare a parameter with a descriptor (and a range for numbers); return its value.
 
     ``default`` fixes the type; lists of floats/strings are typed arrays. A value
     from the params file outside the range makes rclpy refuse it at start-up.
+    Parameters are read-only by default: every node reads its settings once at
+    start-up, so ``ros2 param set`` is refused rather than reported done and ignored.
     """
     d = ParameterDescriptor(description=description, read_only=read_only)
     if isinstance(default, bool):
@@ -126,6 +129,38 @@ class Watchdog:
 
     def stale(self) -> Sequence[str]:
         return [n for n, to in self.timeouts.items() if self.age(n) > to]
+
+
+class OdomHistory:
+    """Recent odometry poses sorted by stamp, for matching camera frames to poses.
+
+    Keeps the newest ``keep`` samples. A stamp more than ``jump_back`` seconds before the
+    newest one means the clock went back (a bag looped, the simulator restarted): the old
+    samples are dropped, since trimming from the oldest would otherwise throw away the new
+    ones and keep the stale ones for good.
+    """
+
+    def __init__(self, keep: int = 600, jump_back: float = 2.0):
+        self.keep, self.jump_back = int(keep), float(jump_back)
+        self.t: list = []
+        self.T: list = []
+
+    def add(self, stamp: float, T) -> bool:
+        """Insert a sample; True when it cleared the history (the clock went back)."""
+        cleared = bool(self.t) and stamp < self.t[-1] - self.jump_back
+        if cleared:
+            self.t.clear()
+            self.T.clear()
+        k = bisect.bisect(self.t, stamp)
+        self.t.insert(k, stamp)
+        self.T.insert(k, T)
+        if len(self.t) > self.keep:
+            n = len(self.t) - self.keep + self.keep // 6   # trim in batches, oldest first
+            del self.t[:n], self.T[:n]
+        return cleared
+
+    def __len__(self) -> int:
+        return len(self.t)
 
 
 class Diagnostics:

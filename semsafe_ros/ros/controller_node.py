@@ -53,10 +53,15 @@ class CbfControllerNode(Node):
         P['output'] = declare(self, 'output', 'ackermann', "'ackermann' (AckermannDriveStamped "
                               "on drive) or 'twist' (TwistStamped on cmd_vel)")
         P['frame_id'] = declare(self, 'frame_id', 'base_link', 'frame of the commands')
+        P['map_frame'] = declare(self, 'map_frame', 'map', 'world frame of the barrier '
+                                 'state, goal and plan (messages in another frame are refused)')
         P['odom_timeout'] = declare(self, 'odom_timeout', 0.25, 'stop when odometry is '
                                     'older than this [s]', 0.01, 10.0)
         P['barrier_timeout'] = declare(self, 'barrier_timeout', 0.3, 'stop when the barrier '
                                        'state is older than this [s]', 0.01, 10.0)
+        P['max_extrapolation'] = declare(self, 'max_extrapolation', 0.5, 'stop when the robot '
+                                         'is farther than this from where the barrier state '
+                                         'was evaluated [m]', 0.01, 100.0)
         P['use_perception'] = declare(self, 'use_perception', True, 'add the perception row '
                                       'when the barrier state carries h_p')
         P['wheelbase'] = declare(self, 'wheelbase', 0.33, 'L [m]', 0.01, 10.0)
@@ -150,6 +155,7 @@ class CbfControllerNode(Node):
 
     def on_barrier(self, msg: JointState):
         try:
+            cv.check_frame('barrier state', msg, self._p['map_frame'])
             self.barrier = cv.msg_to_barrier_state(msg)
         except ValueError as e:
             # A malformed state does not refresh the watchdog: the robot stops on timeout.
@@ -162,6 +168,7 @@ class CbfControllerNode(Node):
 
     def on_goal(self, msg: PoseStamped):
         try:
+            cv.check_frame('goal', msg, self._p['map_frame'])
             self.goal = cv.pose_to_xyz_yaw(msg)
         except ValueError as e:
             self.log('warn', 'goal', f'goal rejected: {e}')
@@ -170,6 +177,7 @@ class CbfControllerNode(Node):
 
     def on_plan(self, msg: Path):
         try:
+            cv.check_frame('plan', msg, self._p['map_frame'])
             pts = cv.path_to_array(msg)
         except ValueError as e:
             self.log('warn', 'plan', f'plan rejected: {e}')
@@ -195,6 +203,12 @@ class CbfControllerNode(Node):
         lag = s.stamp - b.stamp
         if lag > self._p['barrier_timeout']:
             return f'barrier state is for odometry {lag:.2f} s older than the latest'
+        if -lag > self._p['barrier_timeout']:   # a clock mix-up, not a fresh state
+            return f'barrier state is stamped {-lag:.2f} s after the latest odometry'
+        away = float(np.linalg.norm(s.position[:3] - b.eval_state[:3]))
+        if away > self._p['max_extrapolation']:
+            return (f'barrier state was evaluated {away:.2f} m from the robot (more than '
+                    f'max_extrapolation {self._p["max_extrapolation"]} m)')
         return None
 
     def control(self):

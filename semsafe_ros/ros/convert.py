@@ -73,6 +73,30 @@ def message_class(type_name: str):
 # --------------------------------------------------------------------------- images
 
 # encoding -> (numpy dtype, channels)
+# Poses, goals and paths farther than this from their frame's origin are refused: finite but
+# absurd coordinates (a unit mix-up, an uninitialised field) would otherwise overflow the
+# barrier's squared distances or ask the planner for an enormous grid.
+MAX_COORD = 1e6    # [m]
+
+
+def _check_coords(what: str, vals) -> None:
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f'{what} has non-finite numbers')
+    far = max((abs(v) for v in vals), default=0.0)
+    if far > MAX_COORD:
+        raise ValueError(f'{what} has a coordinate of {far:.3g} m, beyond {MAX_COORD:.0e} m '
+                         'of the frame origin')
+
+
+def check_frame(what: str, msg, expected: str) -> None:
+    """Refuse a message stamped in another frame (this package does no tf lookups); an
+    empty frame_id is taken to be ``expected``."""
+    got = msg.header.frame_id
+    if got and got != expected:
+        raise ValueError(f'{what} is in frame {got!r}, not {expected!r} (no tf lookup here: '
+                         'transform it before publishing)')
+
+
 IMAGE_ENCODINGS = {
     'rgb8': (np.uint8, 3), 'bgr8': (np.uint8, 3), 'mono8': (np.uint8, 1),
     'mono16': (np.uint16, 1), '16UC1': (np.uint16, 1), '32FC1': (np.float32, 1),
@@ -166,6 +190,9 @@ class CameraModel:
     cy: float
 
 
+MIN_FOCAL_PX, MAX_FOCAL_PX = 1.0, 1e5
+
+
 def camera_info_to_model(msg: CameraInfo) -> CameraModel:
     k = np.asarray(msg.k, dtype=float)
     if k.shape != (9,) or not np.all(np.isfinite(k)):
@@ -173,6 +200,14 @@ def camera_info_to_model(msg: CameraInfo) -> CameraModel:
     fx, fy, cx, cy = k[0], k[4], k[2], k[5]
     if fx <= 0 or fy <= 0 or msg.width <= 0 or msg.height <= 0:
         raise ValueError(f'CameraInfo has fx={fx}, fy={fy}, size {msg.width}x{msg.height}')
+    # A focal length below a pixel or a principal point far outside the image is not a
+    # camera (an unset or mis-scaled K): back-projected points would land kilometres away.
+    if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
+        raise ValueError(f'CameraInfo focal lengths fx={fx:.3g}, fy={fy:.3g} px are outside '
+                         f'[{MIN_FOCAL_PX}, {MAX_FOCAL_PX:.0e}]')
+    if not (-msg.width <= cx <= 2 * msg.width and -msg.height <= cy <= 2 * msg.height):
+        raise ValueError(f'CameraInfo principal point ({cx:.3g}, {cy:.3g}) is far outside the '
+                         f'{msg.width}x{msg.height} image')
     d = np.asarray(msg.d, dtype=float)
     if d.size and np.any(np.abs(d) > 1e-9):
         raise ValueError('CameraInfo has non-zero distortion; rectify the images first')
@@ -241,6 +276,7 @@ def odometry_to_state(msg: Odometry) -> OdomState:
     vals = [p.x, p.y, p.z, q.w, q.x, q.y, q.z, t.linear.x, t.angular.z]
     if not all(math.isfinite(v) for v in vals):
         raise ValueError('Odometry has non-finite pose or twist')
+    _check_coords('Odometry position', [p.x, p.y, p.z])
     R = quat_to_matrix(q.w, q.x, q.y, q.z)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, (p.x, p.y, p.z)
@@ -268,6 +304,7 @@ def pose_to_xyz_yaw(msg: PoseStamped) -> np.ndarray:
     vals = [p.x, p.y, p.z, q.w, q.x, q.y, q.z]
     if not all(math.isfinite(v) for v in vals):
         raise ValueError('PoseStamped has non-finite numbers')
+    _check_coords('PoseStamped position', [p.x, p.y, p.z])
     if abs(q.w) + abs(q.x) + abs(q.y) + abs(q.z) < 1e-9:
         yaw = 0.0  # an unset orientation: a position goal
     else:
@@ -294,6 +331,7 @@ def path_to_array(msg: Path) -> np.ndarray:
                     for ps in msg.poses], dtype=float).reshape(-1, 3)
     if not np.all(np.isfinite(pts)):
         raise ValueError('Path has non-finite points')
+    _check_coords('Path', [float(np.abs(pts).max())] if len(pts) else [])
     return pts
 
 

@@ -19,7 +19,6 @@ always with the three fields.
 """
 from __future__ import annotations
 
-import bisect
 import collections
 import os
 import time
@@ -33,7 +32,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from . import convert as cv
 from .common import (MAP_QOS, OPTICAL_EXTRINSIC, SENSOR_QOS, Diagnostics, Throttle, declare,
-                     extrinsic_matrix)
+                     OdomHistory, extrinsic_matrix)
 from .node_main import run_node
 
 
@@ -77,7 +76,7 @@ class SemanticLabelerNode(Node):
         self.header = None
         self.views = collections.deque(maxlen=P['max_views'])  # (class img, depth, cam, T)
         self.camera = None
-        self.odom_t, self.odom_T = [], []
+        self.odom = OdomHistory(keep=600)
         self.depth = collections.deque(maxlen=30)   # (stamp, metres)
         self.last_label = -1e9
         self.log = Throttle(self.get_logger())
@@ -109,11 +108,9 @@ class SemanticLabelerNode(Node):
         except ValueError as e:
             self.log('warn', 'odom', f'odometry rejected: {e}')
             return
-        k = bisect.bisect(self.odom_t, s.stamp)
-        self.odom_t.insert(k, s.stamp)
-        self.odom_T.insert(k, s.pose)
-        if len(self.odom_t) > 600:
-            del self.odom_t[:100], self.odom_T[:100]
+        if self.odom.add(s.stamp, s.pose):
+            self.log('warn', 'clock', f'odometry at {s.stamp:.3f} s is older than the history: '
+                     'the clock went back; odometry history cleared')
 
     def on_depth(self, msg: Image):
         try:
@@ -132,11 +129,11 @@ class SemanticLabelerNode(Node):
             self.diag.count('class_images_rejected')
             self.log('error', 'class', f'class image rejected: {e}')
             return
-        if self.camera is None or not self.odom_t:
+        if self.camera is None or not len(self.odom):
             self.log('warn', 'classwait', 'class image before CameraInfo/odometry; skipped')
             return
-        k = int(np.argmin(np.abs(np.asarray(self.odom_t) - t)))
-        if abs(self.odom_t[k] - t) > tol:
+        k = int(np.argmin(np.abs(np.asarray(self.odom.t) - t)))
+        if abs(self.odom.t[k] - t) > tol:
             self.diag.count('class_images_no_odometry')
             self.log('warn', 'classodom', f'class image at {t:.3f} s: no odometry within '
                      f'{tol} s; skipped')
@@ -147,7 +144,7 @@ class SemanticLabelerNode(Node):
             self.diag.count('class_images_rejected')
             self.log('error', 'classsize', f'class image {lab.shape} does not match CameraInfo')
             return
-        self.views.append((lab, depth, self.camera, self.odom_T[k] @ self.base_T_cam))
+        self.views.append((lab, depth, self.camera, self.odom.T[k] @ self.base_T_cam))
         self.diag.count('class_views')
         if self.gmap is not None and time.monotonic() - self.last_label >= \
                 1.0 / self._p['label_rate_hz']:

@@ -38,7 +38,7 @@ from std_srvs.srv import Trigger
 
 from . import convert as cv
 from .common import (MAP_QOS, SENSOR_QOS, Diagnostics, LatencyStats, OPTICAL_EXTRINSIC,
-                     RateMeter, Throttle, declare, extrinsic_matrix)
+                     OdomHistory, RateMeter, Throttle, declare, extrinsic_matrix)
 from .node_main import run_node
 
 # Odometry messages further apart than this are not interpolated between [s].
@@ -117,7 +117,7 @@ class GaussianMapperNode(Node):
         self.camera = None          # PinholeCamera from CameraInfo
         self.rgb = collections.deque(maxlen=30)    # (stamp, msg)
         self.depth = collections.deque()           # (stamp, msg, monotonic arrival)
-        self.odom_t, self.odom_T = [], []          # sorted by stamp
+        self.odom = OdomHistory(keep=600)           # 20 s at 30 Hz
         self.dirty = bool(P['prior_map'])
         self.last_fused_stamp = -math.inf
         self.fused = 0
@@ -169,30 +169,28 @@ class GaussianMapperNode(Node):
             self.diag.count('odom_rejected')
             self.log('warn', 'odom', f'odometry rejected: {e}')
             return
-        k = bisect.bisect(self.odom_t, s.stamp)
-        self.odom_t.insert(k, s.stamp)
-        self.odom_T.insert(k, s.pose)
-        if len(self.odom_t) > 600:  # 20 s at 30 Hz
-            del self.odom_t[:100], self.odom_T[:100]
+        if self.odom.add(s.stamp, s.pose):
+            self.log('warn', 'clock', f'odometry at {s.stamp:.3f} s is older than the history: '
+                     'the clock went back; odometry history cleared')
         if self.depth:
             self.process()
 
     # ------------------------------------------------------------------ fusion
     def _pose_at(self, t: float):
         """Odometry interpolated at t: 'ok' + 4x4, 'wait' or 'none'."""
-        ts, tol = self.odom_t, self._p['sync_tolerance']
+        ts, Ts, tol = self.odom.t, self.odom.T, self._p['sync_tolerance']
         k = bisect.bisect_left(ts, t)
         if k < len(ts) and ts[k] == t:
-            return 'ok', self.odom_T[k]
+            return 'ok', Ts[k]
         if 0 < k < len(ts):
             t0, t1 = ts[k - 1], ts[k]
             if t1 - t0 <= ODOM_MAX_GAP:
-                return 'ok', _interpolate(self.odom_T[k - 1], self.odom_T[k], (t - t0) / (t1 - t0))
+                return 'ok', _interpolate(Ts[k - 1], Ts[k], (t - t0) / (t1 - t0))
             j = k - 1 if t - t0 < t1 - t else k
-            return ('ok', self.odom_T[j]) if abs(ts[j] - t) <= tol else ('none', None)
+            return ('ok', Ts[j]) if abs(ts[j] - t) <= tol else ('none', None)
         if k == len(ts):  # newer than all odometry: it may still come
-            return ('ok', self.odom_T[-1]) if ts and t - ts[-1] <= tol else ('wait', None)
-        return ('ok', self.odom_T[0]) if ts[0] - t <= tol else ('none', None)
+            return ('ok', Ts[-1]) if ts and t - ts[-1] <= tol else ('wait', None)
+        return ('ok', Ts[0]) if ts[0] - t <= tol else ('none', None)
 
     def _rgb_at(self, t: float):
         best = min(self.rgb, key=lambda sm: abs(sm[0] - t), default=None)
@@ -314,7 +312,12 @@ class GaussianMapperNode(Node):
     def publish_map(self):
         if not self.dirty:
             return
-        gmap = self.fusion.map
+        try:
+            gmap = self.fusion.map
+        except ValueError as e:   # numerically broken fusion state: say so, keep running
+            self.diag.count('map_export_failed')
+            self.log('error', 'export', f'map not published: {e}')
+            return
         if len(gmap) == 0:
             return
         self.pub_map.publish(cv.map_to_cloud(gmap, self.get_clock().now().to_msg(),

@@ -95,6 +95,7 @@ class AStarPlannerNode(Node):
 
     def on_map(self, msg: PointCloud2):
         try:
+            cv.check_frame('map', msg, self._p['frame_id'])
             self.gmap = cv.cloud_to_map(msg)
         except ValueError as e:
             self.log('error', 'map', f'map rejected: {e}')
@@ -109,6 +110,7 @@ class AStarPlannerNode(Node):
 
     def on_goal(self, msg: PoseStamped):
         try:
+            cv.check_frame('goal', msg, self._p['frame_id'])
             self.goal = cv.pose_to_xyz_yaw(msg)
         except ValueError as e:
             self.log('warn', 'goal', f'goal rejected: {e}')

@@ -155,6 +155,9 @@ class SimRobotNode(Node):
         cmd = DriveCommand(speed=d.speed, acceleration=d.acceleration,
                            steering_angle=d.steering_angle,
                            steering_angle_velocity=d.steering_angle_velocity)
+        if not cmd.finite:
+            self.get_logger().warn('drive command with non-finite numbers: taken as a stop',
+                                   throttle_duration_sec=2.0)
         try:
             self._accept(self.world.drive_to_input(cmd), msg.header.stamp)
         except ValueError as e:

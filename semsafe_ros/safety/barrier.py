@@ -102,6 +102,9 @@ class BarrierValue:
                 'beta': float(self.beta)}
 
 
+MAX_QUERY_COORD = 1e9   # |coordinate| bound of a query: squared distances stay finite
+
+
 def _as_points(P) -> np.ndarray:
     P = np.asarray(P, dtype=np.float64)
     if P.ndim == 1:
@@ -110,6 +113,9 @@ def _as_points(P) -> np.ndarray:
         raise ValueError(f'query positions must be (3,) or (K, 3), got shape {P.shape}')
     if not np.isfinite(P).all():
         raise ValueError('query position contains NaN or inf')
+    if P.size and np.abs(P).max() > MAX_QUERY_COORD:
+        raise ValueError(f'query position {np.abs(P).max():.3g} from the origin is beyond '
+                         f'{MAX_QUERY_COORD:.0e}: its squared distances would overflow')
     return P
 
 
@@ -169,7 +175,7 @@ def changed_rows(old, new):
     or None when ``new`` does not extend ``old`` (fewer rows, or a barrier field
     present in one map and not the other): then the barrier must be rebuilt."""
     n_old = len(old)
-    if len(new) < n_old:
+    if n_old == 0 or len(new) < n_old:   # nothing to update from: build
         return None
     diff = np.zeros(n_old, bool)
     for name in BARRIER_FIELDS:

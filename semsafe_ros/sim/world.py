@@ -173,11 +173,11 @@ class World:
         clipped to the model's box.
         Steering: ``tan(steering_angle)``, rate-limited by the command's
         steering-angle velocity when set. Unicycle: (speed, speed * tan(delta) / L)
-        with L = 1; double integrator: not a drive model.
+        with L = 1; double integrator: not a drive model. A command with non-finite
+        numbers is taken as a stop (speed 0).
         """
-        vals = (cmd.speed, cmd.steering_angle, cmd.acceleration, cmd.steering_angle_velocity)
-        if not all(math.isfinite(v) for v in vals):
-            return np.zeros(self.dyn.m)
+        if not cmd.finite:   # a broken command is a stop (speed 0), not a coast
+            cmd = DriveCommand(0.0, 0.0, 0.0, 0.0)
         if isinstance(self.dyn, Ackermann):
             v = float(self.x[3])
             if cmd.acceleration > 0:
