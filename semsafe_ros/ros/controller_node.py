@@ -246,7 +246,8 @@ class CbfControllerNode(Node):
         self.publish_command(v_cmd, steer, a, res, h)
         if not res.ok:
             self.diag.count('qp_fallbacks')
-            self.log('warn', 'qp', f'QP {res.status}: braking (h_s = {h:.3f})')
+            self.log('warn', 'qp', f'QP {res.status}: sent the fallback input, the one that best '
+                     f'meets the safety row (h_s = {h:.3f})')
         self.lat.add(1e3 * (time.perf_counter() - t0))
         if self.stopped_reason:
             self.get_logger().info(f'commanding again (was stopped: {self.stopped_reason})')
