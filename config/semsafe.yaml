@@ -99,6 +99,7 @@ cbf_controller:
     odom_timeout: 0.25
     barrier_timeout: 0.3
     max_extrapolation: 0.5     # stop when the state was evaluated farther than this away [m]
+    wait_for_plan: true       # hold at rest until the planner's first path (false: no planner)
     use_perception: true
     wheelbase: 0.33
     v_min: -0.3

@@ -174,6 +174,32 @@ def test_play_publishes_recorded_bytes_and_record_writes_them(tmp_path):
 
 
 @pytest.mark.ros
+def test_clock_flag_defers_to_a_recorded_clock(tmp_path):
+    """A simulator's bag carries /clock in sim time; --clock must not add a second one from
+    the log times (the two interleaved made /clock jump by the wall-clock epoch)."""
+    import rclpy
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    from semsafe_ros.ros.bag import BagPlayer
+    msgs = _odom_msgs(3)
+    clock = [BagMessage('/clock', 'rosgraph_msgs/msg/Clock', m.log_time_ns,
+                        bytes(serialize_message(Clock(clock=cv.ns_to_stamp(k * 10**8)))))
+             for k, m in enumerate(msgs)]
+    with_clock = write_bag(tmp_path / 'sim.mcap', sorted(msgs + clock, key=lambda m: m.log_time_ns))
+    plain = write_bag(tmp_path / 'plain.mcap', msgs)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node('test_clock_player', context=ctx)
+        assert BagPlayer(node, with_clock, clock=True)._clock_pub is None
+        assert '/clock' in BagPlayer(node, with_clock, clock=True).topics   # replayed as recorded
+        assert BagPlayer(node, plain, clock=True)._clock_pub is not None
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.ros
 def test_player_rejects_unknown_topics_and_bad_rate(tmp_path):
     import rclpy
     from semsafe_ros.ros.bag import BagPlayer

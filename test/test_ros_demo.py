@@ -13,15 +13,17 @@ pytest.importorskip('rclpy')
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
-def test_demo_closed_loop(tmp_path):
+@pytest.mark.parametrize('perception', ['on', 'off'])   # on: README command 1 as it is
+def test_demo_closed_loop(tmp_path, perception):
     out = tmp_path / 'demo'
     r = subprocess.run([str(REPO / 'scripts' / 'demo.sh'), '--out', str(out),
-                        '--perception', 'off', '--timeout', '150'],
+                        '--perception', perception, '--timeout', '150'],
                        env=dict(os.environ), capture_output=True, text=True, timeout=200)
-    assert r.returncode in (0, 3), r.stdout + r.stderr
+    assert r.returncode in (0, 3, 4), r.stdout + r.stderr
     s = json.loads((out / 'summary.json').read_text())
     logs = f"\n{r.stdout}\nlogs: {s['logs']}"
     assert s['collision_steps'] == 0 and s['min_clearance_m'] > 0, logs
+    assert s['reached_goal'], f'the car did not reach the goal{logs}'
     assert r.returncode == 0
     assert s['barrier_states'] > 50 and s['commands'] > 50, logs
     assert s['min_h_s'] is not None and s['qp_solved'] > 0, logs

@@ -44,7 +44,8 @@ def test_closed_loop_around_the_plant(plant_map, plant_cloud):
     g = Graph('loop')
     try:
         g.add(BarrierNode, markers_rate_hz=0.0)
-        ctrl = g.add(CbfControllerNode, rate_hz=20.0, v_des=0.4, odom_timeout=0.25)
+        ctrl = g.add(CbfControllerNode, rate_hz=20.0, v_des=0.4, odom_timeout=0.25,
+                     wait_for_plan=False)   # no planner here: straight for the goal
         g.listen('barrier_state', JointState)
         g.listen('drive', Drive)
         g.listen('cbf_qp/state', JointState)
@@ -172,7 +173,7 @@ def test_perception_row_on(plant_map):
     try:
         g.add(BarrierNode, markers_rate_hz=0.0, **{'perception.enabled': True,
                                                    'perception.rate_hz': 1.0})
-        g.add(CbfControllerNode, rate_hz=20.0)
+        g.add(CbfControllerNode, rate_hz=20.0, wait_for_plan=False)   # no planner here
         g.listen('barrier_state', JointState)
         g.listen('cbf_qp/state', JointState)
         sub = plant_map.subset(np.arange(0, len(plant_map), 40))

@@ -263,6 +263,12 @@ class BagPlayer:
             self._pubs[t] = node.create_publisher(message_class(ti.msgtype),
                                                   self.remap.get(t, t), _qos(ti.latched))
         self._clock_pub = None
+        if clock and '/clock' in self.topics:
+            # A recorded /clock (a simulator's) is the time the messages' stamps are in; a
+            # second one from the log times would interleave with it and jump back and forth.
+            clock = False
+            node.get_logger().info('the bag has its own /clock: replaying it (--clock adds '
+                                   'none from the log times)')
         if clock:
             from rosgraph_msgs.msg import Clock
             self._clock_pub = node.create_publisher(Clock, '/clock', 10)

@@ -62,6 +62,9 @@ class CbfControllerNode(Node):
         P['max_extrapolation'] = declare(self, 'max_extrapolation', 0.5, 'stop when the robot '
                                          'is farther than this from where the barrier state '
                                          'was evaluated [m]', 0.01, 100.0)
+        P['wait_for_plan'] = declare(self, 'wait_for_plan', True, 'with a goal but no plan '
+                                     'yet, hold the car at rest (a graph with a planner); '
+                                     'false: head straight for the goal (no planner)')
         P['use_perception'] = declare(self, 'use_perception', True, 'add the perception row '
                                       'when the barrier state carries h_p')
         P['wheelbase'] = declare(self, 'wheelbase', 0.33, 'L [m]', 0.01, 10.0)
@@ -127,6 +130,7 @@ class CbfControllerNode(Node):
         self.rate = RateMeter()
         self.lat = LatencyStats()
         self.stopped_reason = 'starting'
+        self._said_waiting = False
 
         if P['output'] == 'ackermann':
             from ackermann_msgs.msg import AckermannDriveStamped
@@ -221,7 +225,14 @@ class CbfControllerNode(Node):
         self.dyn.z = s.z
         x = np.array([s.x, s.y, s.yaw, s.v])
         h, g, H = b.corrected(s.position)
-        if self.goal is None:
+        # Before the planner's first path the straight line to the goal may run into what the
+        # path goes round (and a car that came to rest facing it cannot turn on the spot).
+        waiting = self.goal is not None and self.plan is None and self._p['wait_for_plan']
+        if waiting and not self._said_waiting:
+            self.get_logger().info('goal but no plan yet: holding at rest until the planner '
+                                   'sends one (wait_for_plan)')
+        self._said_waiting = waiting
+        if self.goal is None or waiting:
             lo, hi = self.dyn.input_bounds(x)
             u_ref = np.array([float(np.clip(-2.0 * s.v, lo[0], hi[0])), 0.0])  # rest
         else:

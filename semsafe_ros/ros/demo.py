@@ -473,7 +473,8 @@ def main(argv=None) -> int:
                     help='on (default): the perception row in the graph; auto: on only when '
                          'a standalone h_p evaluation near the start takes < 1 s (pessimistic: '
                          'it times a cold evaluation); off')
-    ap.add_argument('--sim-seconds', type=float, default=40.0, help='simulated time limit')
+    ap.add_argument('--sim-seconds', type=float, default=90.0, help='simulated time limit '
+                    '(the run ends at the goal before it)')
     ap.add_argument('--timeout', type=float, default=150.0, help='wall-clock limit [s]')
     ap.add_argument('--goal-radius', type=float, default=0.3, help='goal reached within [m]')
     ap.add_argument('--params', default=None, help='params file (default config/semsafe.yaml)')
@@ -489,7 +490,9 @@ def main(argv=None) -> int:
         return 1
     print(format_demo(s))
     print(f'wrote {a.out}/summary.json, summary.txt, trajectory.png, run.mcap')
-    return 0 if s['collision_steps'] == 0 else 3
+    if s['collision_steps']:
+        return 3
+    return 0 if s['reached_goal'] else 4
 
 
 if __name__ == '__main__':

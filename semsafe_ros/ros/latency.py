@@ -74,7 +74,7 @@ def run(gaussians: int, trigger: str, seconds: float, rate: float, warmup: float
                                '-p', 'markers_rate_hz:=0.0'], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
              subprocess.Popen([str(exe / 'cbf_controller'), '--ros-args', '--params-file',
-                               params, '-p', f'trigger:={trigger}']
+                               params, '-p', f'trigger:={trigger}', '-p', 'wait_for_plan:=false']
                               + (['-p', f'rate_hz:={controller_rate}'] if controller_rate else []),
                               env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]

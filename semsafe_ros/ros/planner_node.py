@@ -26,6 +26,11 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import PointCloud2
 
+# Imported at start-up, not at the first plan: the controller holds the car until that plan.
+from ..control.planner import GridParams, OccupancyGrid, ReplanningPlanner
+from ..control.risk_grid import RiskGrid
+from ..map.gaussians import GaussianMap, PositionUncertainty
+from ..safety.barrier import BarrierParams, SafetyBarrier
 from . import convert as cv
 from .common import LATEST_QOS, MAP_QOS, Diagnostics, Throttle, declare
 from .node_main import run_node
@@ -116,10 +121,6 @@ class AStarPlannerNode(Node):
             self.log('warn', 'goal', f'goal rejected: {e}')
 
     def _build_grid(self):
-        from ..control.planner import GridParams, OccupancyGrid, ReplanningPlanner
-        from ..control.risk_grid import RiskGrid
-        from ..map.gaussians import GaussianMap, PositionUncertainty
-        from ..safety.barrier import BarrierParams, SafetyBarrier
         P, z = self._p, self.odom.z
         params = GridParams(resolution=P['resolution'], z_min=z + P['z_min'],
                             z_max=z + P['z_max'], opacity_min=P['opacity_min'],

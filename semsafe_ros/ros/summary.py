@@ -131,7 +131,8 @@ def format_summary(s: dict) -> str:
         f"eval median {b['eval_ms'].get('median', float('nan')):.2f} ms",
         f"commands: {c['messages']} at {c['rate_hz']} Hz; QP solved {c['qp_solved']}, "
         f"fallbacks {c['qp_fallbacks']}, stops {c['stops']}, min safety margin "
-        f"{c['min_safety_margin']}",
+        + (f"{c['min_safety_margin']:.3f}" if isinstance(c['min_safety_margin'], (int, float))
+           else f"{c['min_safety_margin']}"),
         f"plan messages: {s['plan_messages']}",
     ]
     for name, d in s['diagnostics'].items():
