@@ -94,3 +94,21 @@ def test_second_signal_leaves_a_hung_teardown():
     p.send_signal(signal.SIGTERM)
     p.communicate(timeout=60)
     assert p.returncode == 128 + signal.SIGTERM
+
+
+def test_missing_params_file_is_one_line():
+    script = textwrap.dedent('''
+        from rclpy.node import Node
+        from semsafe_ros.ros.node_main import run_node
+
+        class Plain(Node):
+            def __init__(self):
+                super().__init__('plain')
+
+        raise SystemExit(run_node(Plain, args=['x', '--ros-args', '--params-file',
+                                               '/nonexistent/semsafe.yaml']))
+    ''')
+    out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 1, out.stderr
+    assert 'Plain: error:' in out.stderr and 'Traceback' not in out.stderr, out.stderr

@@ -16,6 +16,18 @@ import sys
 SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'label', 'sim', 'render', 'info']
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a flag's default where it says something: not for None (no value, or one the
+    help text explains), switches, or help that already states its default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ''
+        if ('(default' in text or action.default in (None, argparse.SUPPRESS)
+                or isinstance(action.default, bool)):
+            return text
+        return super()._get_help_string(action)
+
+
 def strict_json(obj) -> str:
     """JSON that strict parsers accept: non-finite floats (an empty map's +inf) become null."""
     import json

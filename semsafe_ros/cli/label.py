@@ -1,6 +1,8 @@
 """`semsafe label`: attach semantic classes, confidence and kappa to a Gaussian map."""
 import argparse
 
+from . import DefaultsHelpFormatter
+
 
 def add_parser(sub):
     p = sub.add_parser('label', help='label a Gaussian map from 3D boxes or 2D class-id images',
@@ -8,7 +10,7 @@ def add_parser(sub):
                                    'kappa of config/semantics.yaml: from labelled oriented boxes '
                                    '(JSON), or by accumulating class-id images (mono8/mono16, '
                                    'aligned with the depth camera) over posed views.',
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument('--map', required=True, help='input 3DGS PLY')
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument('--boxes', help='JSON list of boxes: label, center, size, yaw or quaternion')

@@ -1,13 +1,15 @@
 """`semsafe map`: fuse a recorded RGB-D sequence into an attributed Gaussian map PLY."""
 import argparse
 
+from . import DefaultsHelpFormatter
+
 
 def add_parser(sub):
     p = sub.add_parser('map', help='map a recorded RGB-D sequence into a Gaussian map PLY',
                        description='Incrementally fuse colour + depth frames with known camera-to-'
                                    'world poses into a Gaussian map (with per-Gaussian position '
                                    'information info_*) and write it as a 3DGS PLY.',
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument('--color', required=True, help="colour images, a quoted glob: 'DIR/*.jpg'")
     p.add_argument('--depth', required=True, help="depth images, a quoted glob: 'DIR/*.png'")
     p.add_argument('--poses', required=True,

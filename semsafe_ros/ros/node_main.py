@@ -33,8 +33,14 @@ def run_node(node_cls, args=None) -> int:
     # rclpy's own handlers shut the context down from a signal thread while this thread may be
     # logging or destroying publishers: that race crashed nodes with SIGSEGV at Ctrl-C (2 of 25
     # smoke runs). Here a signal only sets a flag; the one thread tears everything down in order.
-    rclpy.init(args=args if args is not None else sys.argv,
-               signal_handler_options=SignalHandlerOptions.NO)
+    name = getattr(node_cls, 'node_name', node_cls.__name__)
+    try:
+        rclpy.init(args=args if args is not None else sys.argv,
+                   signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as e:   # rcl's RCLError: a params file that is missing or not YAML
+        print(f'{name}: error: {e} (a --params-file path is relative to the working '
+              f'directory)', file=sys.stderr)
+        return 1
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)  # kill, bringup scripts: the same clean stop
     node = None
