@@ -83,7 +83,15 @@ def test_planner_survives_a_goal_far_off_and_one_in_another_frame(graph, plant_m
     assert pl.grid is None
     pl.on_goal(cv.make_pose_stamped(1.0, 0.0))            # a sane goal plans again
     pl.replan()
-    assert pl.grid is not None
+    grid = pl.grid
+    assert grid is not None
+    # A new map only hands itself over: the map callback runs on another thread than the
+    # replan timer, and clearing the grid there crashed a build in progress (AttributeError
+    # on None in the demo). The timer swaps it in.
+    pl.on_map(cv.map_to_cloud(plant_map.subset(np.arange(0, len(plant_map), 40)), 0.0, 'map'))
+    assert pl.grid is grid and pl.planner is not None
+    pl.replan()
+    assert pl.grid is not grid and pl.grid is not None
 
 
 def test_labeler_and_planner_refuse_a_cloud_missing_a_gaussian_field(graph, plant_map):

@@ -82,6 +82,7 @@ class AStarPlannerNode(Node):
         if P['z_max'] < P['z_min']:
             raise ValueError('z_max must be >= z_min')
         self.gmap = None
+        self._new_map = None   # the latest decoded map, not yet planned on
         self.grid = None
         self.planner = None
         self.odom = None
@@ -101,11 +102,14 @@ class AStarPlannerNode(Node):
     def on_map(self, msg: PointCloud2):
         try:
             cv.check_frame('map', msg, self._p['frame_id'])
-            self.gmap = cv.cloud_to_map(msg)
+            gmap = cv.cloud_to_map(msg)
         except ValueError as e:
             self.log('error', 'map', f'map rejected: {e}')
             return
-        self.grid = None  # rebuilt around the robot's height at the next replan
+        # Handed over in one assignment; the replan timer (another thread: maps decode in
+        # their own callback group) swaps it in and rebuilds the grid around the robot's
+        # height. Touching the grid here raced a build in progress.
+        self._new_map = gmap
 
     def on_odom(self, msg: Odometry):
         try:
@@ -132,7 +136,8 @@ class AStarPlannerNode(Node):
         pts = np.array([[lo[0], lo[1]], [hi[0], hi[1]], [self.odom.x, self.odom.y],
                         self.goal[:2]])
         bounds = (*(pts.min(0) - P['padding']), *(pts.max(0) + P['padding']))
-        self.grid = OccupancyGrid.from_map(GaussianMap.empty(), params, bounds=bounds)
+        self.grid = self.planner = None    # no half-built grid is planned on if this fails
+        grid = OccupancyGrid.from_map(GaussianMap.empty(), params, bounds=bounds)
         bp = BarrierParams(epsilon=P['epsilon'], robot_radius=P['robot_radius'],
                            opacity_min=P['opacity_min'],
                            uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
@@ -142,12 +147,16 @@ class AStarPlannerNode(Node):
             m = self.gmap.means[:, 2]
             barrier = SafetyBarrier(self.gmap.subset((m >= params.z_min) & (m <= params.z_max)),
                                     bp)
-        RiskGrid(self.grid, bp, check=check, height=z).update(self.gmap, barrier)
+        RiskGrid(grid, bp, check=check, height=z).update(self.gmap, barrier)
         if check:
-            self.diag.set('risk_cleared_cells', int(self.grid.risk_cleared.sum()))
-        self.planner = ReplanningPlanner(self.grid, P['max_deviation'], shorter_by=P['shorter_by'])
+            self.diag.set('risk_cleared_cells', int(grid.risk_cleared.sum()))
+        self.planner = ReplanningPlanner(grid, P['max_deviation'], shorter_by=P['shorter_by'])
+        self.grid = grid
 
     def replan(self):
+        new, self._new_map = self._new_map, None
+        if new is not None:
+            self.gmap, self.grid = new, None
         if self.gmap is None or self.odom is None or self.goal is None or not len(self.gmap):
             return
         t0 = time.perf_counter()
