@@ -112,3 +112,15 @@ def test_missing_params_file_is_one_line():
                          timeout=60)
     assert out.returncode == 1, out.stderr
     assert 'Plain: error:' in out.stderr and 'Traceback' not in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize('exe', ['gaussian_mapper', 'semantic_labeler', 'barrier_node',
+                                 'astar_planner', 'cbf_controller', 'sim_robot'])
+def test_node_help_lists_its_parameters_and_exits(exe):
+    import pathlib
+    out = subprocess.run([str(pathlib.Path(sys.executable).parent / exe), '--help'],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(f'usage: {exe} [--ros-args')
+    assert 'camera_extrinsic' in out.stdout or 'frame_id' in out.stdout
+    assert 'use_sim_time' not in out.stdout

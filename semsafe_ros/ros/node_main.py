@@ -18,8 +18,60 @@ from rclpy.signals import SignalHandlerOptions
 STOP_POLL_S = 0.1
 
 
+# Parameters rclpy declares on every node itself: not this package's to document.
+RCLPY_PARAMETERS = ('use_sim_time', 'start_type_description_service')
+
+
+def parameter_help(node_cls) -> str:
+    """What ``NODE --help`` prints: usage and every declared parameter with its default,
+    range and description (a node with its defaults is built in a private context, not
+    spun, and destroyed)."""
+    from rcl_interfaces.msg import ParameterType
+    ctx = rclpy.Context()
+    rclpy.init(args=[], context=ctx)
+    try:
+        node = node_cls(context=ctx)
+        try:
+            names = sorted(n for n in node._parameters if n not in RCLPY_PARAMETERS)
+            descs = node.describe_parameters(names)
+            rows = []
+            for name, d in zip(names, descs):
+                value = node.get_parameter(name).value
+                rng = ''
+                if d.type == ParameterType.PARAMETER_DOUBLE and d.floating_point_range:
+                    r = d.floating_point_range[0]
+                    rng = f'[{r.from_value:g}, {r.to_value:g}]'
+                elif d.type == ParameterType.PARAMETER_INTEGER and d.integer_range:
+                    r = d.integer_range[0]
+                    rng = f'[{r.from_value}, {r.to_value}]'
+                rows.append((name, repr(value) if isinstance(value, str) else str(value), rng,
+                             d.description))
+        finally:
+            stop_workers = getattr(node, 'stop_workers', None)
+            if stop_workers is not None:
+                stop_workers()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    exe = getattr(node_cls, 'executable', getattr(node_cls, 'node_name', node_cls.__name__))
+    doc = (sys.modules[node_cls.__module__].__doc__ or '').strip().split('\n\n')[0]
+    w = max((len(r[0]) for r in rows), default=0)
+    v = min(max((len(r[1]) for r in rows), default=0), 24)
+    g = max((len(r[2]) for r in rows), default=0)
+    lines = [f'usage: {exe} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE]]', '',
+             doc, '', 'parameters (read at start-up; default, range, what it is):']
+    lines += [f'  {n:<{w}}  {val:<{v}}  {rng:<{g}}  {desc}' for n, val, rng, desc in rows]
+    return '\n'.join(lines)
+
+
 def run_node(node_cls, args=None) -> int:
     """Create ``node_cls()``, spin until shutdown, and always destroy it cleanly."""
+    argv = list(args if args is not None else sys.argv)
+    own = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
+    if '-h' in own or '--help' in own:
+        print(parameter_help(node_cls))
+        sys.stdout.flush()
+        os._exit(0)   # no interpreter finalisation: see the end of this function
     # A crash in a C extension (DDS, torch, open3d) prints every thread's Python stack to the
     # node's log instead of dying silently with status -11.
     faulthandler.enable()

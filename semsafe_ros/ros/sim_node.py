@@ -43,8 +43,11 @@ from .node_main import run_node
 
 
 class SimRobotNode(Node):
-    def __init__(self):
-        super().__init__('sim_robot')
+    node_name = 'sim_robot'
+
+    def __init__(self, **node_kwargs):
+        # node_kwargs (context, parameter_overrides, ...) as the other nodes: tests, --help.
+        super().__init__(self.node_name, **node_kwargs)
         from semsafe_ros.sim.scenes import Scene, make_scene
         from semsafe_ros.sim.sensors import CameraIntrinsics, CameraMount, DepthNoise
         from semsafe_ros.sim.world import ActuatorParams, WorldConfig, build_world
