@@ -8,7 +8,7 @@ from semsafe_ros.cli import main
 BARRIER_KEYS = {'h_s', 'grad', 'hessian', 'min_rho', 'bound_low', 'bound_high', 'evaluated',
                 'total', 'time_ms'}
 BENCH_KEYS = {'size', 'exact_numpy_ms', 'exact_torch_ms', 'culled_ms', 'culled_p95_ms',
-              'baseline_ms', 'index_build_ms', 'index_update_ms', 'cores'}
+              'baseline_ms', 'baseline_full_ms', 'index_build_ms', 'index_update_ms', 'cores'}
 
 
 def run_cli(args, capsys):
@@ -71,6 +71,7 @@ def test_bench_barrier_json_contract(plant_ply, capsys):
         assert BENCH_KEYS <= set(r)
         assert all(r[k] > 0 for k in BENCH_KEYS)
         assert r['baseline_ms'] > r['culled_ms']
+        assert r['speedup_vs_full_baseline'] == pytest.approx(r['baseline_full_ms'] / r['culled_ms'])
 
 
 def test_bench_table_and_bad_sizes(plant_ply, capsys):

@@ -6,7 +6,9 @@ opacity statistics stay real. Queries run along a trajectory that weaves
 between the plants. Reported per size: median (and p95 for the culled path)
 time of exact numpy, exact torch, certified-culled value + gradient + Hessian,
 and the SAFER-Splat-style baseline (ellipsoid distances + one CBF row per
-Gaussian + piqp), plus index build and incremental update (+5 %) times.
+Gaussian + piqp), both as the safety table runs it (``baseline``: the exact active set,
+the same answer from the rows it may violate) and as SAFER-Splat builds it
+(``baseline full``: every row), plus index build and incremental update (+5 %) times.
 """
 import argparse
 
@@ -166,6 +168,11 @@ def bench_size(base, size: int, args, show: bool) -> dict:
     v = np.array([0.5, 0.0, 0.0])
     u_ref = np.array([1.0, 0.0, 0.0])
     base_t = timed(lambda i: cbf.filter(P[kb[i]], v, u_ref, BaselineGains()), len(kb))
+    # The QP as SAFER-Splat builds it, a row for every Gaussian: what the issue-3 speed-up
+    # target was set against; the exact active set above (cull=True, the safety table's) has
+    # the same answer at a fraction of the cost.
+    cbf.cull = False
+    full_t = timed(lambda i: cbf.filter(P[kb[i]], v, u_ref, BaselineGains()), len(kb))
     del cbf
     total = bar.total
     _progress(f'{tag}: incremental update', show)
@@ -183,6 +190,8 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         'total_after_filter': total, 'evaluated_median': float(np.median(evaluated)),
         'beta': float(bar.params.beta_for(total)),
         'speedup_vs_baseline': float(np.median(base_t) / np.median(culled)),
+        'baseline_full_ms': float(np.median(full_t)),
+        'speedup_vs_full_baseline': float(np.median(full_t) / np.median(culled)),
         'queries': len(P), 'exact_queries': len(kx), 'baseline_queries': len(kb),
         'torch_device': str(tb_device), 'torch_threads': torch.get_num_threads(),
     }
@@ -253,11 +262,11 @@ def run(args):
           f'{args.exact_queries} exact, {args.baseline_queries} baseline (medians, ms); torch '
           f'{results[0]["torch_device"]}, {results[0]["torch_threads"]} thread(s)')
     cols = ['size', 'exact_numpy_ms', 'exact_torch_ms', 'culled_ms', 'culled_p95_ms',
-            'culled_cpu_p95_ms', 'baseline_ms', 'index_build_ms', 'index_update_ms', 'evaluated_median',
-            'speedup_vs_baseline']
+            'culled_cpu_p95_ms', 'baseline_ms', 'baseline_full_ms', 'index_build_ms',
+            'index_update_ms', 'evaluated_median', 'speedup_vs_baseline',
+            'speedup_vs_full_baseline']
     heads = ['size', 'exact np', 'exact torch', 'culled', 'culled p95', 'cpu p95', 'baseline',
-             'build',
-             'update +5%', 'evaluated', 'speedup']
+             'base. full', 'build', 'update +5%', 'evaluated', 'speedup', 'sp. full']
     print(' '.join(f'{h:>11}' for h in heads))
     for r in results:
         print(' '.join(f'{r[c]:>11.0f}' if c in ('size', 'evaluated_median')
