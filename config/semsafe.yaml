@@ -82,6 +82,7 @@ astar_planner:
     padding: 1.0
     max_deviation: 0.5
     shorter_by: 0.0
+    max_cells: 16000000        # 200 x 200 m at 5 cm; a goal beyond the grid it allows is refused
     risk_inflation: false      # also inflate by each Gaussian's AV@R uncertainty term
     epsilon: 0.1               # with risk_inflation: as barrier_node's
     prior_position_var: 0.0    # with risk_inflation: as barrier_node's

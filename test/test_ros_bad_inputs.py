@@ -102,7 +102,7 @@ def test_labeler_and_planner_refuse_a_cloud_missing_a_gaussian_field(graph, plan
     pl, lab = graph.add(AStarPlannerNode), graph.add(SemanticLabelerNode)
     pl.on_map(msg)                                       # was a KeyError out of the callback
     lab.on_map(msg)
-    assert pl.gmap is None and lab.gmap is None and lab.diag.counters['maps_rejected'] == 1
+    assert pl._new_map is None and lab.gmap is None and lab.diag.counters['maps_rejected'] == 1
 
 
 def test_barrier_node_builds_after_an_empty_map_and_refuses_far_queries(graph, plant_map):
@@ -114,10 +114,20 @@ def test_barrier_node_builds_after_an_empty_map_and_refuses_far_queries(graph, p
     for _ in range(3):    # every later map used to be refused after an empty one
         b.process_map(cv.map_to_cloud(wall, 0.0, 'map'))
         assert b.current.barrier.total > 0
-    from semsafe_ros.safety.barrier import SafetyBarrier
     with pytest.raises(ValueError, match='overflow'):
         b.current.barrier.evaluate(np.array([1e200, 0.0, 0.0]))
-    assert isinstance(b.current.barrier, SafetyBarrier)
+    # an evaluation that fails in the node: no state sent (the controller's watchdog stops
+    # the car), the node keeps answering
+    sent = []
+    b.pub_state.publish = sent.append
+    b.on_odom(odom_msg(0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
+    assert len(sent) == 1
+
+    def broken(p):
+        raise ValueError('broken map numbers')
+    b.current.barrier.evaluate = broken
+    b.on_odom(odom_msg(0.0, 0.0, 0.0, 0.0, 0.0, 1.1))
+    assert len(sent) == 1 and b.diag.counters['evaluations_failed'] == 1
 
 
 def test_mapper_refuses_a_camera_info_that_is_not_a_camera(graph):

@@ -193,7 +193,7 @@ def test_clock_flag_defers_to_a_recorded_clock(tmp_path):
     try:
         node = rclpy.create_node('test_clock_player', context=ctx)
         assert BagPlayer(node, with_clock, clock=True)._clock_pub is None
-        assert '/clock' in BagPlayer(node, with_clock, clock=True).topics   # replayed as recorded
+        assert '/clock' in BagPlayer(node, with_clock, clock=True)._pubs   # replayed as recorded
         assert BagPlayer(node, plain, clock=True)._clock_pub is not None
     finally:
         rclpy.try_shutdown(context=ctx)

@@ -56,9 +56,12 @@ def test_drive_command_with_acceleration_recovers_the_qp_input():
                                       acceleration=abs(a), steering_angle_velocity=0.0))
     np.testing.assert_allclose(u, [a, math.tan(delta)])
     v0 = w.x[3]
-    for _ in range(3):   # a broken command is a stop, not a coast at the current speed
+    for _ in range(3):   # a broken command is a brake, not a coast at the current speed
         w.step_drive(DriveCommand(float('nan'), 0.0, 0.0, 0.0))
     assert np.isfinite(w.x).all() and w.x[3] < v0 - 0.05
+    for _ in range(20):  # ... that ends at rest, not in reverse
+        w.step_drive(DriveCommand(float('nan'), 0.0, 0.0, 0.0))
+    assert 0.0 <= w.x[3] < 1e-6
     with pytest.raises(ValueError):
         World(s, DoubleIntegrator(), np.zeros(6), with_camera=False).drive_to_input(
             DriveCommand(0.0, 0.0, 0.0, 0.0))

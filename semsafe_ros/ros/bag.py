@@ -266,7 +266,7 @@ class BagPlayer:
         if clock and '/clock' in self.topics:
             # A recorded /clock (a simulator's) is the time the messages' stamps are in; a
             # second one from the log times would interleave with it and jump back and forth.
-            clock = False
+            clock = self.clock = False
             node.get_logger().info('the bag has its own /clock: replaying it (--clock adds '
                                    'none from the log times)')
         if clock:

@@ -72,7 +72,6 @@ def message_class(type_name: str):
 
 # --------------------------------------------------------------------------- images
 
-# encoding -> (numpy dtype, channels)
 # Poses, goals and paths farther than this from their frame's origin are refused: finite but
 # absurd coordinates (a unit mix-up, an uninitialised field) would otherwise overflow the
 # barrier's squared distances or ask the planner for an enormous grid.
@@ -97,6 +96,7 @@ def check_frame(what: str, msg, expected: str) -> None:
                          'transform it before publishing)')
 
 
+# encoding -> (numpy dtype, channels)
 IMAGE_ENCODINGS = {
     'rgb8': (np.uint8, 3), 'bgr8': (np.uint8, 3), 'mono8': (np.uint8, 1),
     'mono16': (np.uint16, 1), '16UC1': (np.uint16, 1), '32FC1': (np.float32, 1),

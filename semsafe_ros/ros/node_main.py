@@ -67,8 +67,7 @@ def parameter_help(node_cls) -> str:
 def run_node(node_cls, args=None) -> int:
     """Create ``node_cls()``, spin until shutdown, and always destroy it cleanly."""
     argv = list(args if args is not None else sys.argv)
-    own = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
-    if '-h' in own or '--help' in own:
+    if '-h' in argv[1:] or '--help' in argv[1:]:   # before or after --ros-args
         print(parameter_help(node_cls))
         sys.stdout.flush()
         os._exit(0)   # no interpreter finalisation: see the end of this function
@@ -89,9 +88,10 @@ def run_node(node_cls, args=None) -> int:
     try:
         rclpy.init(args=args if args is not None else sys.argv,
                    signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as e:   # rcl's RCLError: a params file that is missing or not YAML
-        print(f'{name}: error: {e} (a --params-file path is relative to the working '
-              f'directory)', file=sys.stderr)
+    except Exception as e:   # rcl's RCLError: a params file that is missing or not YAML, ...
+        hint = (' (a --params-file path is relative to the working directory)'
+                if '--params-file' in argv else '')
+        print(f'{name}: error: {e}{hint}', file=sys.stderr)
         return 1
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)  # kill, bringup scripts: the same clean stop

@@ -16,6 +16,7 @@ barrier's own clearance at the robot's height reaches ``inflation_margin``.
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -65,6 +66,9 @@ class AStarPlannerNode(Node):
         P['shorter_by'] = declare(self, 'shorter_by', 0.0, 'on a map change, take a new path '
                                   'this much shorter than the rest of the current one [m] '
                                   '(0: off)', 0.0, 100.0)
+        P['max_cells'] = declare(self, 'max_cells', 16_000_000, 'largest grid (cells) the '
+                                 'map, robot and goal may span; beyond it the goal is refused',
+                                 1, 2_000_000_000)
         P['risk_inflation'] = declare(self, 'risk_inflation', False, 'inflate each Gaussian '
                                       'also by its AV@R uncertainty term c_eps s (Sigma_pos as '
                                       'barrier_node forms it)')
@@ -83,6 +87,7 @@ class AStarPlannerNode(Node):
             raise ValueError('z_max must be >= z_min')
         self.gmap = None
         self._new_map = None   # the latest decoded map, not yet planned on
+        self._map_lock = threading.Lock()
         self.grid = None
         self.planner = None
         self.odom = None
@@ -109,7 +114,8 @@ class AStarPlannerNode(Node):
         # Handed over in one assignment; the replan timer (another thread: maps decode in
         # their own callback group) swaps it in and rebuilds the grid around the robot's
         # height. Touching the grid here raced a build in progress.
-        self._new_map = gmap
+        with self._map_lock:
+            self._new_map = gmap
 
     def on_odom(self, msg: Odometry):
         try:
@@ -131,7 +137,7 @@ class AStarPlannerNode(Node):
                             robot_radius=P['robot_radius'],
                             inflation_margin=P['inflation_margin'], padding=P['padding'],
                             risk_inflation=P['risk_inflation'], risk_step=P['risk_step'],
-                            risk_max=P['risk_max'])
+                            risk_max=P['risk_max'], max_cells=P['max_cells'])
         lo, hi = self.gmap.bounds()
         pts = np.array([[lo[0], lo[1]], [hi[0], hi[1]], [self.odom.x, self.odom.y],
                         self.goal[:2]])
@@ -154,7 +160,8 @@ class AStarPlannerNode(Node):
         self.grid = grid
 
     def replan(self):
-        new, self._new_map = self._new_map, None
+        with self._map_lock:
+            new, self._new_map = self._new_map, None
         if new is not None:
             self.gmap, self.grid = new, None
         if self.gmap is None or self.odom is None or self.goal is None or not len(self.gmap):

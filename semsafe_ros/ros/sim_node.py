@@ -161,6 +161,9 @@ class SimRobotNode(Node):
         if not cmd.finite:
             self.get_logger().warn('drive command with non-finite numbers: taken as a stop',
                                    throttle_duration_sec=2.0)
+            if not self.P['lockstep']:   # free run: brake at every step, as on a stale command
+                self._cmd_wall = -math.inf
+                return
         try:
             self._accept(self.world.drive_to_input(cmd), msg.header.stamp)
         except ValueError as e:

@@ -174,10 +174,10 @@ class World:
         Steering: ``tan(steering_angle)``, rate-limited by the command's
         steering-angle velocity when set. Unicycle: (speed, speed * tan(delta) / L)
         with L = 1; double integrator: not a drive model. A command with non-finite
-        numbers is taken as a stop (speed 0).
+        numbers is the model's brake for this step (ending at rest, not reversing).
         """
-        if not cmd.finite:   # a broken command is a stop (speed 0), not a coast
-            cmd = DriveCommand(0.0, 0.0, 0.0, 0.0)
+        if not cmd.finite:   # a broken command is a brake (to rest, not past it), not a coast
+            return self.dyn.brake_input(self.x, dt=self.cfg.dt)
         if isinstance(self.dyn, Ackermann):
             v = float(self.x[3])
             if cmd.acceleration > 0:
