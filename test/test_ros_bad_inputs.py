@@ -162,3 +162,22 @@ def test_class_table_with_broken_yaml_says_where(tmp_path):
     p.write_text('classes:\n  - {id: 0, name: wall\n')
     with pytest.raises(ValueError, match=r'not valid YAML \(line \d+'):
         ClassTable.from_yaml(str(p))
+
+
+def test_controller_holds_at_rest_until_the_first_plan(graph):
+    """With a goal but no plan yet the straight line to the goal is not a path (the demo's
+    car drove into the table the path goes round); with the plan it drives."""
+    from semsafe_ros.ros.controller_node import CbfControllerNode
+    ctrl = graph.add(CbfControllerNode)
+    sent = []
+    ctrl.pub_cmd.publish = sent.append
+    ctrl.on_goal(cv.make_pose_stamped(2.0, 0.0))
+    for k in range(3):
+        ctrl.on_odom(odom_msg(0.0, 0.0, 0.0, 0.0, 0.0, 5.0 + 0.05 * k))
+        ctrl.on_barrier(cv.barrier_state_to_msg(_state(stamp=5.0 + 0.05 * k)))
+        ctrl.control()
+    assert ctrl.stopped_reason is None                      # commanding, not a fault stop
+    assert all(abs(m.drive.speed) < 1e-6 for m in sent[-3:])   # rest (to solver tolerance)
+    ctrl.on_plan(cv.array_to_path(np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]), 0.0))
+    ctrl.control()
+    assert sent[-1].drive.speed > 0.01
