@@ -50,6 +50,7 @@ barrier_node:
     robot_radius: 0.05
     opacity_min: 0.1
     tolerance: 0.0001
+    backend: auto          # single-query barrier: auto (numba where it imports), numba, numpy
     prior_position_var: 0.0
     h_cap: 100.0
     ground_z: -1000.0      # Gaussians below this height are ground (the demo: 0.05)

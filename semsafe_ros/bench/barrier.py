@@ -4,7 +4,8 @@ Maps of each size are built by tiling the real splat ``plant.ply`` with random
 poses (yaw about the up axis, jittered positions on a grid), so the scale and
 opacity statistics stay real. Queries run along a trajectory that weaves
 between the plants. Reported per size: median (and p95 for the culled path)
-time of exact numpy, exact torch, certified-culled value + gradient + Hessian,
+time of exact numpy, exact torch, certified-culled value + gradient + Hessian
+(the compiled single-query kernel by default, and the numpy path for comparison),
 and the SAFER-Splat-style baseline (ellipsoid distances + one CBF row per
 Gaussian + piqp), both as the safety table runs it (``baseline``: the exact active set,
 the same answer from the rows it may violate) and as SAFER-Splat builds it
@@ -35,6 +36,9 @@ def add_parser(sub):
     p.add_argument('--torch-threads', type=int, default=1,
                    help='torch CPU threads (default 1: with other work on the cores, more '
                         'threads spin and slow down badly; 0 = torch default)')
+    p.add_argument('--backend', default='auto', choices=('auto', 'numba', 'numpy'),
+                   help='single-query culled path (BarrierParams.backend, default auto: numba '
+                        'where it imports); the numpy path is timed alongside either way')
     p.add_argument('--json', action='store_true', help='print a JSON list, one object per size')
     p.add_argument('--avar-mc', action='store_true',
                    help='instead: print the AV@R linearisation vs Monte Carlo table')
@@ -133,7 +137,7 @@ def bench_size(base, size: int, args, show: bool) -> dict:
     P = trajectory(gmap, args.queries, args.seed)
     _progress(f'{tag}: index build', show)
     t0 = time.perf_counter()
-    bar = SafetyBarrier(gmap, BarrierParams())
+    bar = SafetyBarrier(gmap, BarrierParams(backend=args.backend))
     build_ms = (time.perf_counter() - t0) * 1e3
     bar.evaluate(P[0])
     _progress(f'{tag}: culled queries', show)
@@ -144,6 +148,14 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         culled_cpu.append((time.thread_time() - c0) * 1e3)
         culled.append((time.perf_counter() - t0) * 1e3)
     culled, culled_cpu = np.array(culled), np.array(culled_cpu)
+    # the same queries through the numpy path (the one before the compiled kernel)
+    if bar.backend == 'numpy':
+        culled_np = culled
+    else:
+        _progress(f'{tag}: culled queries, numpy path', show)
+        bar_np = SafetyBarrier(gmap, BarrierParams(backend='numpy'))
+        culled_np = timed(lambda i: bar_np.evaluate(P[i]), len(P))
+        del bar_np
     evaluated = [bar.evaluate(p).evaluated for p in P[:20]]
     kx = np.linspace(0, len(P) - 1, max(1, args.exact_queries)).astype(int)
     _progress(f'{tag}: exact numpy', show)
@@ -184,6 +196,7 @@ def bench_size(base, size: int, args, show: bool) -> dict:
         'exact_torch_ms': float(np.median(torch_t)), 'culled_ms': float(np.median(culled)),
         'culled_p95_ms': float(np.percentile(culled, 95)), 'baseline_ms': float(np.median(base_t)),
         'culled_cpu_ms': float(np.median(culled_cpu)),
+        'culled_numpy_ms': float(np.median(culled_np)), 'backend': bar.backend,
         'culled_cpu_p95_ms': float(np.percentile(culled_cpu, 95)),
         'index_build_ms': build_ms, 'index_update_ms': update_ms,
         'cores': machine()['cores'],
@@ -260,13 +273,14 @@ def run(args):
     m = machine()
     print(f'machine: {m["cores"]} cores, {m["cpu"]}; queries {args.queries} culled, '
           f'{args.exact_queries} exact, {args.baseline_queries} baseline (medians, ms); torch '
-          f'{results[0]["torch_device"]}, {results[0]["torch_threads"]} thread(s)')
+          f'{results[0]["torch_device"]}, {results[0]["torch_threads"]} thread(s); culled '
+          f'single query: {results[0]["backend"]}')
     cols = ['size', 'exact_numpy_ms', 'exact_torch_ms', 'culled_ms', 'culled_p95_ms',
-            'culled_cpu_p95_ms', 'baseline_ms', 'baseline_full_ms', 'index_build_ms',
+            'culled_cpu_p95_ms', 'culled_numpy_ms', 'baseline_ms', 'baseline_full_ms', 'index_build_ms',
             'index_update_ms', 'evaluated_median', 'speedup_vs_baseline',
             'speedup_vs_full_baseline']
-    heads = ['size', 'exact np', 'exact torch', 'culled', 'culled p95', 'cpu p95', 'baseline',
-             'base. full', 'build', 'update +5%', 'evaluated', 'speedup', 'sp. full']
+    heads = ['size', 'exact np', 'exact torch', 'culled', 'culled p95', 'cpu p95', 'culled np',
+             'baseline', 'base. full', 'build', 'update +5%', 'evaluated', 'speedup', 'sp. full']
     print(' '.join(f'{h:>11}' for h in heads))
     for r in results:
         print(' '.join(f'{r[c]:>11.0f}' if c in ('size', 'evaluated_median')

@@ -65,6 +65,8 @@ class BarrierNode(Node):
                                    'are not obstacles', 0.0, 1.0)
         P['tolerance'] = declare(self, 'tolerance', 1e-4, 'certified interval width [m]',
                                  1e-8, 1.0)
+        P['backend'] = declare(self, 'backend', 'auto', 'single-query barrier path: auto '
+                               '(compiled where numba imports), numba, or numpy')
         P['prior_position_var'] = declare(self, 'prior_position_var', 0.0,
                                           'Sigma_pos of Gaussians without information [m^2]',
                                           0.0, 1.0)
@@ -115,8 +117,14 @@ class BarrierNode(Node):
         self.params = BarrierParams(
             epsilon=P['epsilon'], beta=P['beta'] or None, robot_radius=P['robot_radius'],
             opacity_min=P['opacity_min'], tolerance=P['tolerance'], margin=P['margin'],
-            uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
+            backend=P['backend'], uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
         self.mount_T = extrinsic_matrix(P['camera_extrinsic'])
+        # The compiled single-query barrier: load (or compile) it now, not at the first map,
+        # for the same reason as the perception kernels below.
+        from ..safety.barrier import _load_kernel
+        if _load_kernel(self.params.backend) is not None:
+            from ..safety.kernels import compile_kernels as compile_barrier
+            self.get_logger().info(f'barrier kernel ready in {compile_barrier():.1f} s')
 
         # (map, SafetyBarrier, PerceptionUtility) of the current map, swapped in one
         # assignment: readers take one snapshot, so the three always belong together

@@ -41,6 +41,7 @@ from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
 from .index import CellIndex, smax_bound
 
 DERIV_WEIGHT_FLOOR = 1e-14
+BACKENDS = ('auto', 'numba', 'numpy')
 _I6 = np.array([a for a, _ in SYM6])
 _J6 = np.array([b for _, b in SYM6])
 
@@ -55,6 +56,9 @@ class BarrierParams:
     uncertainty: PositionUncertainty = field(default_factory=PositionUncertainty)
     margin: float = 0.02          # tolerated soft-min conservatism log(M)/beta (scene units)
     cell_size: float | None = None  # index cell edge; None: chosen from the map
+    # single-query culled path: 'numba' (compiled, safety/kernels.py), 'numpy', or 'auto'
+    # (numba where it imports); batches and the exact path are numpy either way
+    backend: str = 'auto'
 
     def __post_init__(self):
         c_epsilon(self.epsilon)  # validates epsilon
@@ -68,6 +72,8 @@ class BarrierParams:
             raise ValueError(f'margin must be > 0, got {self.margin}')
         if self.cell_size is not None and not self.cell_size > 0:
             raise ValueError(f'cell_size must be > 0, got {self.cell_size}')
+        if self.backend not in BACKENDS:
+            raise ValueError(f'backend must be one of {BACKENDS}, got {self.backend!r}')
 
     def beta_for(self, n_gaussians: int) -> float:
         """The beta rule: the given beta, else log(max(M, 2)) / margin."""
@@ -100,6 +106,19 @@ class BarrierValue:
                 'bound_high': float(self.bound_high), 'evaluated': int(self.evaluated),
                 'total': int(self.total), 'position': [float(x) for x in self.position],
                 'beta': float(self.beta)}
+
+
+def _load_kernel(backend: str):
+    """The compiled single-query module for ``backend`` (None: numpy)."""
+    if backend == 'numpy':
+        return None
+    try:
+        from . import kernels
+    except ImportError as e:
+        if backend == 'numba':
+            raise ImportError(f'barrier backend numba: numba does not import ({e})') from e
+        return None
+    return kernels
 
 
 MAX_QUERY_COORD = 1e9   # |coordinate| bound of a query: squared distances stay finite
@@ -195,6 +214,8 @@ class SafetyBarrier:
     def __init__(self, gmap: GaussianMap, params: BarrierParams = BarrierParams()):
         self.params = params
         self.c_eps = c_epsilon(params.epsilon)
+        # a flag, not the module: barriers are deep-copied and pickled (workers, snapshots)
+        self._compiled = _load_kernel(params.backend) is not None
         self._build(gmap)
 
     # ---- map handling ------------------------------------------------------
@@ -293,6 +314,8 @@ class SafetyBarrier:
                     'min_rho': inf.copy(), 'bound_low': inf.copy(), 'bound_high': inf.copy(),
                     'evaluated': np.zeros(K, np.int64), 'total': self.total, 'beta': beta}
         idx = self.index
+        if K == 1 and not exact and self._compiled:
+            return self._query_compiled(P[0], beta)
         if exact:   # one query at a time through the preallocated all-rows path
             parts = [self._softmin(P[k:k + 1], None, None, np.full(1, -np.inf), beta)
                      for k in range(K)]
@@ -308,6 +331,42 @@ class SafetyBarrier:
         out['total'] = self.total
         out['beta'] = beta
         return out
+
+    @property
+    def backend(self) -> str:
+        """The single-query culled path in use: 'numba' or 'numpy'."""
+        return 'numba' if self._compiled else 'numpy'
+
+    def _query_compiled(self, p, beta) -> dict:
+        """kernels.query_one: select + _softmin for one query, in one compiled pass."""
+        from . import kernels as k
+        idx = self.index
+        st = idx.store
+        cat = np.ascontiguousarray
+        out = np.empty(k.OUT_SIZE)
+        log_b = math.log(min(0.5 * math.expm1(beta * self.params.tolerance), 0.5))
+        k.query_one(cat(p, dtype=np.float64), beta, log_b, DERIV_WEIGHT_FLOOR, self.c_eps,
+                    float(self.params.robot_radius), idx.uniform_kappa, idx.kappa_const,
+                    idx.n_alive < st.n,
+                    cat(idx.b_lo), cat(idx.b_hi), cat(idx.b_lo_in), cat(idx.b_hi_in),
+                    cat(idx.b_rmax), cat(idx.b_kmin), cat(idx.b_kmax), cat(idx.b_log_count),
+                    cat(idx.block_cell_start), cat(idx.block_cell_end),
+                    cat(idx.lo), cat(idx.hi), cat(idx.lo_in), cat(idx.hi_in), cat(idx.rmax),
+                    cat(idx.kmin), cat(idx.kmax), cat(idx.log_count), cat(idx.loose),
+                    cat(idx.main_start), cat(idx.main_end), cat(idx.delta_start),
+                    cat(idx.delta_end), st._means, st._s6, st._kappa, st._logw, out)
+        h = out[k.OUT_H:k.OUT_H + 1].copy()
+        hess = np.empty((1, 3, 3))
+        hess[0, _I6, _J6] = out[k.OUT_HESS6:k.OUT_HESS6 + 6]
+        hess[0, _J6, _I6] = out[k.OUT_HESS6:k.OUT_HESS6 + 6]
+        hmean = np.empty((1, 3, 3))
+        hmean[0, _I6, _J6] = out[k.OUT_HMEAN6:k.OUT_HMEAN6 + 6]
+        hmean[0, _J6, _I6] = out[k.OUT_HMEAN6:k.OUT_HMEAN6 + 6]
+        return {'h_s': h, 'grad': out[None, k.OUT_GRAD:k.OUT_GRAD + 3].copy(), 'hessian': hess,
+                'hessian_mean': hmean, 'min_rho': out[k.OUT_MIN_RHO:k.OUT_MIN_RHO + 1].copy(),
+                'bound_low': out[k.OUT_LOW:k.OUT_LOW + 1].copy(), 'bound_high': h.copy(),
+                'evaluated': np.array([int(out[k.OUT_EVALUATED])], np.int64),
+                'total': self.total, 'beta': beta}
 
     def _softmin(self, P, q, rows, log_skipped, beta) -> dict:
         """Shifted log-sum-exp over (query, row) pairs sorted by query (rows=None: all rows,
