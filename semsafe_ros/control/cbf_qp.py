@@ -117,10 +117,15 @@ class QpResult:
 
 
 def _finite(*arrays) -> bool:
+    # called several times a step on a handful of numbers: plain floats through math, arrays
+    # through the ufunc and the method (np.all's dispatch wrapper costs more than the test)
     for a in arrays:
         if a is None:
             continue
-        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+        if isinstance(a, float):
+            if not math.isfinite(a):
+                return False
+        elif not np.isfinite(np.asarray(a, dtype=float)).all():
             return False
     return True
 
@@ -279,13 +284,13 @@ class CbfQpController:
             return self._fallback(x, grad, SOLVER_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
                                   iters=iters, a_s=a_s, b_s=b_s)
         z = np.array(res.x)
-        u = np.clip(z[:m], lo, hi)
+        u = np.minimum(np.maximum(z[:m], lo), hi)   # np.clip's wrapper costs more here
         # Given u the optimal slack is exact; an interior-point delta at an active bound
         # with zero multiplier only converges like sqrt(mu).
         delta = max(float(b_p - a_p @ u), 0.0) if perception is not None else 0.0
         margin = float(a_s @ u - b_s)
         scale = 1.0 + abs(b_s) + float(np.abs(a_s).sum())
-        if not (_finite(u) and margin >= -tol * scale and np.all(np.abs(z[:m] - u) <= 1e-5 * (1 + np.abs(u)))):
+        if not (_finite(u) and margin >= -tol * scale and (np.abs(z[:m] - u) <= 1e-5 * (1 + np.abs(u))).all()):
             return self._fallback(x, grad, CHECK_FAILED, u_ref, h, h_p, t0, solve_ms=solve_ms,
                                   iters=iters, a_s=a_s, b_s=b_s)
 
