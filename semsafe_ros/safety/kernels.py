@@ -59,14 +59,22 @@ def _box_bound(px, py, pz, lo, hi, lo_in, hi_in, rmax, kmin, kmax, j, uniform, k
 
 
 @njit(cache=True, nogil=True)
-def _rho(px, py, pz, means, s6, i, kappa, c_eps, r_rob):
-    """avar.clearance_terms(order=0) of row i."""
+def _offset(px, py, pz, means, i):
+    """p - mu_i and its squared norm; a robot closer than M_FLOOR to the mean is moved to
+    mu + M_FLOOR e_x (as avar.clearance_terms)."""
     r0 = px - means[0, i]
     r1 = py - means[1, i]
     r2 = pz - means[2, i]
     t = r0 * r0 + r1 * r1 + r2 * r2
     if t < _MF2:
-        r0, r1, r2, t = M_FLOOR, 0.0, 0.0, _MF2
+        return M_FLOOR, 0.0, 0.0, _MF2
+    return r0, r1, r2, t
+
+
+@njit(cache=True, nogil=True)
+def _rho(px, py, pz, means, s6, i, kappa, c_eps, r_rob):
+    """avar.clearance_terms(order=0) of row i."""
+    r0, r1, r2, t = _offset(px, py, pz, means, i)
     q = (s6[0, i] * r0 * r0 + s6[1, i] * r1 * r1 + s6[2, i] * r2 * r2
          + 2.0 * (s6[3, i] * r0 * r1 + s6[4, i] * r0 * r2 + s6[5, i] * r1 * r2))
     q /= t
@@ -85,12 +93,7 @@ def _hess_term(k, hm, hs, ai, aj, gi, gj, kappa, c_eps, inv_ts, aa, w, beta, acc
 def _accumulate(px, py, pz, means, s6, i, kappa, c_eps, r_rob, w, beta, acc):
     """Add row i's weighted gradient, Hessian and switching term (clearance_terms order 2;
     scalars throughout: a per-row array allocation would cost more than the arithmetic)."""
-    r0 = px - means[0, i]
-    r1 = py - means[1, i]
-    r2 = pz - means[2, i]
-    t = r0 * r0 + r1 * r1 + r2 * r2
-    if t < _MF2:
-        r0, r1, r2, t = M_FLOOR, 0.0, 0.0, _MF2
+    r0, r1, r2, t = _offset(px, py, pz, means, i)
     S00, S11, S22, S01, S02, S12 = s6[0, i], s6[1, i], s6[2, i], s6[3, i], s6[4, i], s6[5, i]
     u0 = S00 * r0 + S01 * r1 + S02 * r2
     u1 = S01 * r0 + S11 * r1 + S12 * r2
