@@ -247,7 +247,7 @@ class CbfQpController:
             a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
         lo, hi = self.dyn.input_bounds(x)
         # Best achievable a_s . u over the box: if it is short of b_s no input keeps the row.
-        best = float(np.sum(np.maximum(a_s * lo, a_s * hi)))
+        best = float(np.maximum(a_s * lo, a_s * hi).sum())
         relaxed = False
         if best < b_s - tol and self.braking and self.params.relax_infeasible \
                 and certify is not None and not no_obstacle:
