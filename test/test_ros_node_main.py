@@ -124,3 +124,13 @@ def test_node_help_lists_its_parameters_and_exits(exe):
     assert out.stdout.startswith(f'usage: {exe} [--ros-args')
     assert 'camera_extrinsic' in out.stdout or 'frame_id' in out.stdout
     assert 'use_sim_time' not in out.stdout
+
+
+def test_barrier_node_refuses_an_unknown_backend_in_one_line():
+    import pathlib
+    out = subprocess.run([str(pathlib.Path(sys.executable).parent / 'barrier_node'),
+                          '--ros-args', '-p', 'backend:=cuda'],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1, out.stderr
+    assert "backend must be one of ('auto', 'numba', 'numpy')" in out.stderr
+    assert 'Traceback' not in out.stderr, out.stderr
