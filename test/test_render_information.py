@@ -240,3 +240,65 @@ def test_band_threads_give_the_same_blocks():
     total = int(((box[:, 1] - box[:, 0] + 1) * (box[:, 3] - box[:, 2] + 1)).sum())
     bands = row_bands(proj, total // 2 + 1)
     assert len(bands) >= 2 and bands[0][0] == 0 and bands[-1][1] == cam.height
+
+
+@pytest.mark.parametrize('noise', [SensorNoise(), SensorNoise(use_color=False),
+                                   SensorNoise(use_depth=False, color_sigma=0.1),
+                                   SensorNoise(depth_alpha_min=0.0, depth_sigma_quad=0.0)],
+                         ids=['rgbd', 'depth', 'color', 'depth-all-pixels'])
+def test_compiled_moments_match_the_torch_bands_on_the_plant(plant_map, noise):
+    """backend='numba' (render/information_kernels.py) against the torch row bands, float64:
+    the same blocks up to summation order, with early termination, a background colour and
+    a subset of ids; and on the float32 map tensors the mapper uses, the two agree to
+    float32 rounding (the kernel sums in float64, the bands in float32)."""
+    pytest.importorskip('numba')
+    cam = PinholeCamera.primesense(80, 60)
+    bg = torch.tensor([0.2, 0.3, 0.1], dtype=F64)
+    for eye, t_min in (([0.0, -0.3, -1.6], 1e-4), ([0.9, 0.1, -1.0], 0.0)):
+        T = look_at(eye, [0.0, 0.0, 0.0], up=[0, -1, 0])
+        ref = position_information(plant_map, cam, T, noise, dtype=F64, background=bg,
+                                   t_min=t_min, backend='torch')
+        H = position_information(plant_map, cam, T, noise, dtype=F64, background=bg,
+                                 t_min=t_min, backend='numba')
+        scale = np.abs(ref).max()
+        assert scale > 0 and (np.abs(ref).reshape(len(ref), -1).max(1) > 0).sum() > 1000
+        assert np.allclose(H, ref, rtol=1e-9, atol=1e-10 * scale)
+    ids = np.arange(0, len(plant_map), 7)
+    sub = position_information(plant_map, cam, T, noise, dtype=F64, background=bg, ids=ids,
+                               t_min=t_min, backend='numba')
+    assert np.allclose(sub, H[ids], rtol=1e-12, atol=1e-14 * scale)
+    f32 = [position_information(plant_map, cam, T, noise, background=bg, t_min=t_min,
+                                backend=b) for b in ('numba', 'torch')]
+    assert np.abs(f32[0] - f32[1]).max() < 1e-5 * scale
+
+
+def test_compiled_moments_hand_big_views_to_the_torch_bands(plant_map, monkeypatch):
+    """More box pairs than max_pairs: the kernel declines and the torch bands, which bound
+    the memory, sum the view; the blocks are the same."""
+    pytest.importorskip('numba')
+    import semsafe_ros.render.information as info
+    cam = PinholeCamera.primesense(80, 60)
+    T = look_at([0.0, -0.3, -1.6], [0.0, 0.0, 0.0], up=[0, -1, 0])
+    ref = position_information(plant_map, cam, T, dtype=F64, backend='numba')
+    bands = []
+    real = info.band_pairs
+    monkeypatch.setattr(info, 'band_pairs', lambda *a, **k: bands.append(a[1:3]) or real(*a, **k))
+    small = position_information(plant_map, cam, T, dtype=F64, backend='numba', max_pairs=20_000)
+    assert len(bands) > 1
+    assert np.allclose(small, ref, rtol=1e-9, atol=1e-10 * np.abs(ref).max())
+    with pytest.raises(ValueError, match='backend'):
+        position_information(plant_map, cam, T, backend='cuda')
+
+
+def test_information_warm_up_leaves_nothing_to_compile(plant_map):
+    """compile_kernels (scripts/setup.sh, the mapper node at start-up) compiles the one
+    signature real views use, float32 or float64 map tensors alike."""
+    ik = pytest.importorskip('semsafe_ros.render.information_kernels')
+    ik.compile_kernels()
+    before = set(ik.moments.signatures)
+    assert before
+    cam = PinholeCamera.primesense(80, 60)
+    T = look_at([0.0, -0.3, -1.6], [0.0, 0.0, 0.0], up=[0, -1, 0])
+    for dt in (torch.float32, F64):
+        position_information(plant_map.subset(np.arange(5000)), cam, T, dtype=dt)
+    assert set(ik.moments.signatures) == before

@@ -36,6 +36,9 @@ def add_parser(sub):
                    help='only the speed runs (1), not accuracy, held-out depth and labelling')
     p.add_argument('--max-frames', type=int, default=None,
                    help='map only the first N frames of the sequence in the speed runs')
+    p.add_argument('--info-backend', default='auto', choices=('auto', 'numba', 'torch'),
+                   help="the information model's moment sums (FusionParams.info_backend; "
+                        'default auto: numba where it imports)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -125,7 +128,9 @@ def run(args):
         if info and args.skip_info_run:
             continue
         fusion, st = map_sequence(seq, cam, FusionParams(information=info, info_every=every,
-                                                         info_async=pipelined), args.stride,
+                                                         info_async=pipelined,
+                                                         info_backend=args.info_backend),
+                                  args.stride,
                                   max_frames=args.max_frames)
         runs[name] = (fusion, st)
         n = max(st['frames'], 1)

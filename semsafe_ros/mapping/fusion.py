@@ -96,8 +96,14 @@ class FusionParams:
     # ``threads``). 2 helps in line (12.3 -> 13.7 frames/s on ICL), but with info_async the
     # worker and the mapping thread already fill the 2 cores (15.0 -> 12.6 frames/s).
     info_threads: int = 1
+    # How the information model sums its per-pair moments: 'numba' (one compiled pass,
+    # render/information_kernels.py), 'torch' (row bands), or 'auto' (numba where it imports)
+    info_backend: str = 'auto'
 
     def __post_init__(self):
+        if self.info_backend not in ('auto', 'numba', 'torch'):  # (no torch import here)
+            raise ValueError(f"info_backend must be 'auto', 'numba' or 'torch', got "
+                             f'{self.info_backend!r}')
         if not self.voxel_size > 0:
             raise ValueError(f'voxel_size must be > 0, got {self.voxel_size}')
         if int(self.pixel_stride) < 1:
@@ -521,7 +527,8 @@ class GaussianFusion:
             torch.set_num_threads(int(self.params.torch_threads))
         try:
             H = np.asarray(position_information(view, cam, T, noise,
-                                                threads=max(int(self.params.info_threads), 1)),
+                                                threads=max(int(self.params.info_threads), 1),
+                                                backend=self.params.info_backend),
                            dtype=np.float64)
         finally:
             if self.params.torch_threads > 0:

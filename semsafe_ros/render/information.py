@@ -341,7 +341,8 @@ def fisher_from_jacobian(mj: MeanJacobian, n: int, num_pixels: int,
 def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
                          noise: SensorNoise = SensorNoise(), ids=None, differentiable=False,
                          device=None, dtype=torch.float32, near=0.05, far=50.0, background=None,
-                         max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN, threads=1, **kw):
+                         max_pairs=DEFAULT_MAX_PAIRS, t_min=T_MIN, threads=1,
+                         backend: str = 'auto', **kw):
     """Per-Gaussian Fisher blocks of the means for one RGB-D view, (N, 3, 3).
 
     ``gmap_or_tensors``: a GaussianMap, or a dict of render tensors (``map_tensors``).
@@ -351,7 +352,12 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     ``threads`` > 1 (not with ``differentiable``): the image is cut into at least that many
     row bands, processed by that many Python threads (torch kernels release the GIL; no
     OpenMP pool that spins on busy cores); the same blocks up to summation order.
+    ``backend``: how the per-pair moment sums run without ``differentiable`` on the CPU:
+    ``'numba'`` (one compiled pass, :mod:`.information_kernels`; ``threads`` unused),
+    ``'torch'`` (the row bands above), or ``'auto'`` (numba where it imports).
     """
+    if backend not in INFO_BACKENDS:
+        raise ValueError(f'backend must be one of {INFO_BACKENDS}, got {backend!r}')
     ts, n = _tensors(gmap_or_tensors, device, dtype)
     n = ts['means'].shape[0] if n is None else n
     dt, dev = ts['means'].dtype, ts['means'].device
@@ -366,7 +372,11 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         def band(rows):
             bp = band_pairs(proj, rows[0], rows[1], t_min)
             return None if bp is None else (bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
-        if noise.use_color or noise.use_depth:
+        sensed = noise.use_color or noise.use_depth
+        compiled = (sensed and not differentiable and dev.type == 'cpu' and backend != 'torch'
+                    and _moments_compiled(_moments_kernel(backend == 'numba'), proj, cz, noise,
+                                          bg, t_min, max_pairs, E))
+        if sensed and not compiled:
             if threads > 1 and not differentiable:
                 wdt = (proj.box[:, 1] - proj.box[:, 0] + 1) * (proj.box[:, 3] - proj.box[:, 2] + 1)
                 per = min(max_pairs, int(wdt.sum()) // int(threads) + 1)
@@ -391,6 +401,48 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     if differentiable:
         return H
     return H.double().cpu().numpy()
+
+
+INFO_BACKENDS = ('auto', 'numba', 'torch')
+
+
+def _moments_kernel(required: bool):
+    try:
+        from . import information_kernels
+    except ImportError as e:
+        if required:
+            raise ImportError(f'information backend numba: numba does not import ({e})') from e
+        return None
+    return information_kernels
+
+
+def _moments_compiled(kernel, proj: Projected, cz, noise: SensorNoise, bg, t_min, max_pairs,
+                      E) -> bool:
+    """Add the moment sums of every live pair to E through the compiled kernel; False when
+    there is no kernel or the boxes hold more than ``max_pairs`` pairs (the torch bands then
+    bound the memory)."""
+    if kernel is None:
+        return False
+    def col(x, dt=np.float64):
+        return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=dt)
+    m2 = col(proj.mean2d)
+    cn = col(proj.conic)
+    box = col(proj.box, np.int64)
+    czn = col(cz)
+    bgn = col(bg)
+    En = np.zeros((E.shape[1], kernel.NUM_MOMENTS))
+    cam = proj.camera
+    done = kernel.moments(
+        m2[:, 0].copy(), m2[:, 1].copy(), cn[:, 0].copy(), cn[:, 1].copy(), cn[:, 2].copy(),
+        col(proj.opacity), box[:, 0].copy(), box[:, 1].copy(), box[:, 2].copy(),
+        box[:, 3].copy(), czn[0], czn[1], czn[2], czn[3], int(cam.width), int(cam.height),
+        float(t_min), bool(noise.use_color), bool(noise.use_depth), float(bgn[0]),
+        float(bgn[1]), float(bgn[2]), 1.0 / float(noise.color_sigma) ** 2,
+        float(noise.depth_alpha_min), float(noise.depth_sigma0), float(noise.depth_sigma_quad),
+        int(max_pairs), En)
+    if done:
+        E += torch.from_numpy(En.T).to(E.dtype)
+    return bool(done)
 
 
 _POOL = {}
