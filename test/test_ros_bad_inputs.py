@@ -156,6 +156,14 @@ def test_odometry_history_after_the_clock_goes_back():
     assert h.t[-1] == pytest.approx(5 + 79 / 30) and len(h) <= 60
 
 
+def test_odometry_history_nearest_sample():
+    from semsafe_ros.ros.common import OdomHistory
+    h = OdomHistory()
+    for t in (1.0, 2.0, 4.0):
+        h.add(t, t)
+    assert [h.nearest(q) for q in (-5.0, 1.4, 1.5, 1.6, 3.0, 3.9, 9.0)] == [0, 0, 0, 1, 1, 2, 2]
+
+
 def test_class_table_with_broken_yaml_says_where(tmp_path):
     from semsafe_ros.mapping.semantics import ClassTable
     p = tmp_path / 'classes.yaml'

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from semsafe_ros.compiled import optional_kernels
+
 from .camera import PinholeCamera
 from .splat import (DEFAULT_MAX_PAIRS, T_MIN, Projected, band_pairs, gather, map_tensors, project,
                     render, row_bands, segment_cumsum, segment_sum)
@@ -407,13 +409,8 @@ INFO_BACKENDS = ('auto', 'numba', 'torch')
 
 
 def _moments_kernel(required: bool):
-    try:
-        from . import information_kernels
-    except ImportError as e:
-        if required:
-            raise ImportError(f'information backend numba: numba does not import ({e})') from e
-        return None
-    return information_kernels
+    return optional_kernels('semsafe_ros.render.information_kernels',
+                            'information backend numba', required)
 
 
 def _moments_compiled(kernel, proj: Projected, cz, noise: SensorNoise, bg, t_min, max_pairs,
@@ -423,21 +420,18 @@ def _moments_compiled(kernel, proj: Projected, cz, noise: SensorNoise, bg, t_min
     bound the memory)."""
     if kernel is None:
         return False
-    def col(x, dt=np.float64):
+    def rows(x, dt=np.float64):   # (components, K), each row contiguous
         return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=dt)
-    m2 = col(proj.mean2d)
-    cn = col(proj.conic)
-    box = col(proj.box, np.int64)
-    czn = col(cz)
-    bgn = col(bg)
-    En = np.zeros((E.shape[1], kernel.NUM_MOMENTS))
+    mx, my = rows(proj.mean2d.T)
+    ca, cb, cc = rows(proj.conic.T)
+    x0, x1, y0, y1 = rows(proj.box.T, np.int64)
+    bg0, bg1, bg2 = (float(v) for v in bg)
+    En = np.zeros(E.shape[::-1])    # (K, NUM_MOMENTS): the kernel adds a Gaussian's together
     cam = proj.camera
     done = kernel.moments(
-        m2[:, 0].copy(), m2[:, 1].copy(), cn[:, 0].copy(), cn[:, 1].copy(), cn[:, 2].copy(),
-        col(proj.opacity), box[:, 0].copy(), box[:, 1].copy(), box[:, 2].copy(),
-        box[:, 3].copy(), czn[0], czn[1], czn[2], czn[3], int(cam.width), int(cam.height),
-        float(t_min), bool(noise.use_color), bool(noise.use_depth), float(bgn[0]),
-        float(bgn[1]), float(bgn[2]), 1.0 / float(noise.color_sigma) ** 2,
+        mx, my, ca, cb, cc, rows(proj.opacity), x0, x1, y0, y1, *rows(cz),
+        int(cam.width), int(cam.height), float(t_min), bool(noise.use_color),
+        bool(noise.use_depth), bg0, bg1, bg2, 1.0 / float(noise.color_sigma) ** 2,
         float(noise.depth_alpha_min), float(noise.depth_sigma0), float(noise.depth_sigma_quad),
         int(max_pairs), En)
     if done:

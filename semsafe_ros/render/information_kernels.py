@@ -21,15 +21,12 @@ from numba import njit
 
 from .splat import ALPHA_MAX, ALPHA_MIN
 
-NUM_MOMENTS = 18   # information.NUM_MOMENTS: 12 of alpha2 m m^T, 5 of beta m, gamma
-
-
 @njit(cache=True, nogil=True)
 def moments(mx, my, ca, cb, cc, op, x0, x1, y0, y1, c0, c1, c2, z, W, H, t_min,
             use_color, use_depth, bg0, bg1, bg2, inv_color_var, depth_alpha_min, ds0, dsq,
             max_pairs, E):
-    """Add every live pair's moment terms to ``E`` (K, NUM_MOMENTS: a Gaussian's sums
-    together, the pairs come in pixel order); False (E untouched)
+    """Add every live pair's moment terms to ``E`` (K, information.NUM_MOMENTS: a
+    Gaussian's sums together, the pairs come in pixel order); False (E untouched)
     when the boxes hold more than ``max_pairs`` pairs (the caller bands them instead)."""
     K = mx.shape[0]
     total = 0

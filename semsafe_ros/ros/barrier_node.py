@@ -121,10 +121,10 @@ class BarrierNode(Node):
         self.mount_T = extrinsic_matrix(P['camera_extrinsic'])
         # The compiled single-query barrier: load (or compile) it now, not at the first map,
         # for the same reason as the perception kernels below.
-        from ..safety.barrier import _load_kernel
-        if _load_kernel(self.params.backend) is not None:
-            from ..safety.kernels import compile_kernels as compile_barrier
-            self.get_logger().info(f'barrier kernel ready in {compile_barrier():.1f} s')
+        from ..safety.barrier import warm_up
+        took = warm_up(self.params.backend)
+        if took is not None:
+            self.get_logger().info(f'barrier kernel ready in {took:.1f} s')
 
         # (map, SafetyBarrier, PerceptionUtility) of the current map, swapped in one
         # assignment: readers take one snapshot, so the three always belong together

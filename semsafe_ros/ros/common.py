@@ -159,6 +159,14 @@ class OdomHistory:
             del self.t[:n], self.T[:n]
         return cleared
 
+    def nearest(self, stamp: float) -> int:
+        """Index of the sample closest in time to ``stamp`` (the earlier on a tie); the
+        history must not be empty."""
+        k = bisect.bisect_left(self.t, stamp)
+        if k == len(self.t) or (k > 0 and stamp - self.t[k - 1] <= self.t[k] - stamp):
+            return k - 1
+        return k
+
     def __len__(self) -> int:
         return len(self.t)
 

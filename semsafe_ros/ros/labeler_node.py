@@ -132,7 +132,7 @@ class SemanticLabelerNode(Node):
         if self.camera is None or not len(self.odom):
             self.log('warn', 'classwait', 'class image before CameraInfo/odometry; skipped')
             return
-        k = int(np.argmin(np.abs(np.asarray(self.odom.t) - t)))
+        k = self.odom.nearest(t)
         if abs(self.odom.t[k] - t) > tol:
             self.diag.count('class_images_no_odometry')
             self.log('warn', 'classodom', f'class image at {t:.3f} s: no odometry within '

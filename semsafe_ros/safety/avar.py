@@ -25,6 +25,8 @@ S2_FLOOR = 1e-24
 
 # Order of the 6 unique covariance entries used throughout safety/.
 SYM6 = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+SYM6_ROWS = np.array([a for a, _ in SYM6])   # row and column of each entry, for fancy indexing
+SYM6_COLS = np.array([b for _, b in SYM6])
 
 
 def c_epsilon(epsilon: float) -> float:
@@ -50,9 +52,8 @@ def sym6_to_matrices(s6: np.ndarray) -> np.ndarray:
     """(N, 6) in SYM6 order -> (N, 3, 3)."""
     s6 = np.asarray(s6, dtype=np.float64).reshape(-1, 6)
     out = np.empty((s6.shape[0], 3, 3))
-    for k, (a, b) in enumerate(SYM6):
-        out[:, a, b] = s6[:, k]
-        out[:, b, a] = s6[:, k]
+    out[:, SYM6_ROWS, SYM6_COLS] = s6
+    out[:, SYM6_COLS, SYM6_ROWS] = s6
     return out
 
 

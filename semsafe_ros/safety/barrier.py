@@ -34,16 +34,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from semsafe_ros.compiled import optional_kernels
 from semsafe_ros.map.gaussians import (GaussianMap, PositionUncertainty,
                                        regularised_inverse, sigmoid)
 
-from .avar import M_FLOOR, S2_FLOOR, SYM6, c_epsilon, clearance_terms, sym6
+from .avar import (M_FLOOR, S2_FLOOR, SYM6, SYM6_COLS, SYM6_ROWS, c_epsilon, clearance_terms,
+                   sym6, sym6_to_matrices)
 from .index import CellIndex, smax_bound
 
 DERIV_WEIGHT_FLOOR = 1e-14
 BACKENDS = ('auto', 'numba', 'numpy')
-_I6 = np.array([a for a, _ in SYM6])
-_J6 = np.array([b for _, b in SYM6])
 
 
 @dataclass
@@ -112,13 +112,15 @@ def _load_kernel(backend: str):
     """The compiled single-query module for ``backend`` (None: numpy)."""
     if backend == 'numpy':
         return None
-    try:
-        from . import kernels
-    except ImportError as e:
-        if backend == 'numba':
-            raise ImportError(f'barrier backend numba: numba does not import ({e})') from e
-        return None
-    return kernels
+    return optional_kernels('semsafe_ros.safety.kernels', 'barrier backend numba',
+                            required=backend == 'numba')
+
+
+def warm_up(backend: str = 'auto'):
+    """Load (or compile) the compiled single query that ``backend`` uses, before the first
+    query: numba holds the GIL while it compiles. Seconds it took; None on the numpy path."""
+    kernels = _load_kernel(backend)
+    return None if kernels is None else kernels.compile_kernels()
 
 
 MAX_QUERY_COORD = 1e9   # |coordinate| bound of a query: squared distances stay finite
@@ -344,7 +346,7 @@ class SafetyBarrier:
         st = idx.store
         cat = np.ascontiguousarray
         out = np.empty(k.OUT_SIZE)
-        log_b = math.log(min(0.5 * math.expm1(beta * self.params.tolerance), 0.5))
+        log_b = idx.log_budget(beta, self.params.tolerance)
         k.query_one(cat(p, dtype=np.float64), beta, log_b, DERIV_WEIGHT_FLOOR, self.c_eps,
                     float(self.params.robot_radius), idx.uniform_kappa, idx.kappa_const,
                     idx.n_alive < st.n,
@@ -356,14 +358,9 @@ class SafetyBarrier:
                     cat(idx.main_start), cat(idx.main_end), cat(idx.delta_start),
                     cat(idx.delta_end), st._means, st._s6, st._kappa, st._logw, out)
         h = out[k.OUT_H:k.OUT_H + 1].copy()
-        hess = np.empty((1, 3, 3))
-        hess[0, _I6, _J6] = out[k.OUT_HESS6:k.OUT_HESS6 + 6]
-        hess[0, _J6, _I6] = out[k.OUT_HESS6:k.OUT_HESS6 + 6]
-        hmean = np.empty((1, 3, 3))
-        hmean[0, _I6, _J6] = out[k.OUT_HMEAN6:k.OUT_HMEAN6 + 6]
-        hmean[0, _J6, _I6] = out[k.OUT_HMEAN6:k.OUT_HMEAN6 + 6]
-        return {'h_s': h, 'grad': out[None, k.OUT_GRAD:k.OUT_GRAD + 3].copy(), 'hessian': hess,
-                'hessian_mean': hmean, 'min_rho': out[k.OUT_MIN_RHO:k.OUT_MIN_RHO + 1].copy(),
+        return {'h_s': h, 'grad': out[None, k.OUT_GRAD:k.OUT_GRAD + 3].copy(),
+                'hessian': sym6_to_matrices(out[k.OUT_HESS6:k.OUT_HESS6 + 6]),
+                'hessian_mean': sym6_to_matrices(out[k.OUT_HMEAN6:k.OUT_HMEAN6 + 6]), 'min_rho': out[k.OUT_MIN_RHO:k.OUT_MIN_RHO + 1].copy(),
                 'bound_low': out[k.OUT_LOW:k.OUT_LOW + 1].copy(), 'bound_high': h.copy(),
                 'evaluated': np.array([int(out[k.OUT_EVALUATED])], np.int64),
                 'total': self.total, 'beta': beta}
@@ -420,7 +417,7 @@ class SafetyBarrier:
         pk = P[0][:, None] if K == 1 else P[q[keep]].T
         _, g, H6 = clearance_terms(pk - st.means[:, rk], st.s6[:, rk], st.kappa[rk], self.c_eps,
                                    self.params.robot_radius, order=2)
-        gg6 = g[_I6] * g[_J6]
+        gg6 = g[SYM6_ROWS] * g[SYM6_COLS]
         if K == 1:
             w = e_keep / S[0]
             hm6 = (H6 @ w)[None]
@@ -437,16 +434,11 @@ class SafetyBarrier:
                             axis=1)
             hs6 = np.stack([np.bincount(qk, weights=H6[k] * w, minlength=K) for k in range(6)],
                            axis=1)
-        hs6 += beta * grad[:, _I6] * grad[:, _J6]
-        hess = np.empty((K, 3, 3))
-        hess[:, _I6, _J6] = hs6
-        hess[:, _J6, _I6] = hs6
-        # sum_i w_i hess rho_i: the Hessian without the switching term
+        hs6 += beta * grad[:, SYM6_ROWS] * grad[:, SYM6_COLS]
+        # hessian_mean, sum_i w_i hess rho_i: the Hessian without the switching term
         # -beta (sum_i w_i g_i g_i^T - grad grad^T) (negative semidefinite; large at ridges)
-        hmean = np.empty((K, 3, 3))
-        hmean[:, _I6, _J6] = hm6
-        hmean[:, _J6, _I6] = hm6
-        return {'h_s': h, 'grad': grad, 'hessian': hess, 'hessian_mean': hmean, 'min_rho': min_rho,
+        return {'h_s': h, 'grad': grad, 'hessian': sym6_to_matrices(hs6),
+                'hessian_mean': sym6_to_matrices(hm6), 'min_rho': min_rho,
                 'bound_low': np.minimum(low, h), 'bound_high': h.copy(),
                 'evaluated': evaluated.astype(np.int64)}
 

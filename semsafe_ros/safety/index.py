@@ -325,6 +325,13 @@ class CellIndex:
             qc, cells = qc[o], cells[o]
         return rho_hat, finite, rh, skipped, qc, cells
 
+    @staticmethod
+    def log_budget(beta: float, tolerance: float, budget_share: float = 0.5) -> float:
+        """log B, B = min(budget_share expm1(beta tol), 1/2): the skipped mass a query may
+        leave out, relative to exp(-beta rho_hat). B <= 1/2 keeps the cell of the rho_hat
+        minimiser (bound >= 0 > log B) evaluated."""
+        return math.log(min(budget_share * math.expm1(beta * tolerance), 0.5))
+
     def select(self, P: np.ndarray, beta: float, tolerance: float, budget_share: float = 0.5):
         """Rows to evaluate for each query so that the skipped mass is certified negligible.
 
@@ -339,8 +346,7 @@ class CellIndex:
         on the skipped mass ``sum exp(-beta rho_i)`` (-inf when nothing was skipped).
         """
         K, C = len(P), self.n_cells
-        # B <= 1/2 keeps the cell of the rho_hat minimiser (bound >= 0 > log B) evaluated
-        log_b = math.log(min(budget_share * math.expm1(beta * tolerance), 0.5))
+        log_b = self.log_budget(beta, tolerance, budget_share)
         rho_hat, finite, rh, skipped, qc, cells = self._candidates(P, beta, log_b)
         a = self.cell_bounds(P[qc], cells)
         a *= -beta
