@@ -123,11 +123,12 @@ PYEOF
 fi
 
 "$VENV/bin/semsafe" --help >/dev/null
-# numba compiles the barrier, information and perception kernels on first use (~20-60 s, holding the GIL); do it once
+# numba compiles the barrier, mapping, information and perception kernels on first use (~20-60 s, holding the GIL); do it once
 # here so that no node or test pays it mid-run (the cache lives beside the package's modules).
-say "compiling the barrier, information and perception kernels into numba's cache"
+say "compiling the barrier, mapping, information and perception kernels into numba's cache"
 "$VENV/bin/python" -c 'from semsafe_ros.safety.kernels import compile_kernels; print(f"[setup] barrier kernel ready in {compile_kernels():.0f} s")'
-"$VENV/bin/python" -c 'from semsafe_ros.render.information_kernels import compile_kernels; print(f"[setup] information kernel ready in {compile_kernels():.0f} s")'
+"$VENV/bin/python" -c 'from semsafe_ros.mapping.fusion_kernels import compile_kernels; print(f"[setup] mapping (Gaussian shape) kernel ready in {compile_kernels():.0f} s")'
+"$VENV/bin/python" -c 'from semsafe_ros.render.information_kernels import compile_kernels; print(f"[setup] information kernels ready in {compile_kernels():.0f} s")'
 "$VENV/bin/python" -c 'from semsafe_ros.perception.utility import compile_kernels; print(f"[setup] perception kernels ready in {compile_kernels(threads=(1, 2)):.0f} s")'
 echo "$want_stamp" > "$STAMP"
 say "done: $VENV"

@@ -249,8 +249,9 @@ def test_band_threads_give_the_same_blocks():
 def test_compiled_moments_match_the_torch_bands_on_the_plant(plant_map, noise):
     """backend='numba' (render/information_kernels.py) against the torch row bands, float64:
     the same blocks up to summation order, with early termination, a background colour and
-    a subset of ids; and on the float32 map tensors the mapper uses, the two agree to
-    float32 rounding (the kernel sums in float64, the bands in float32)."""
+    a subset of ids (the compiled path projects too: information_kernels.project); and on
+    the float32 map tensors the mapper uses, the kernel stays nearer the float64 blocks than
+    the bands (it projects and sums in float64, the bands in float32)."""
     pytest.importorskip('numba')
     cam = PinholeCamera.primesense(80, 60)
     bg = torch.tensor([0.2, 0.3, 0.1], dtype=F64)
@@ -267,9 +268,12 @@ def test_compiled_moments_match_the_torch_bands_on_the_plant(plant_map, noise):
     sub = position_information(plant_map, cam, T, noise, dtype=F64, background=bg, ids=ids,
                                t_min=t_min, backend='numba')
     assert np.allclose(sub, H[ids], rtol=1e-12, atol=1e-14 * scale)
-    f32 = [position_information(plant_map, cam, T, noise, background=bg, t_min=t_min,
-                                backend=b) for b in ('numba', 'torch')]
-    assert np.abs(f32[0] - f32[1]).max() < 1e-5 * scale
+    # float32 map tensors: the compiled path projects in float64 too, so it is nearer the
+    # float64 blocks than the torch path in float32 (measured 6e-5 against 1.5e-4 of the
+    # largest block here, 8e-6 against 6e-4 from the first pose)
+    err = {b: np.abs(position_information(plant_map, cam, T, noise, background=bg, t_min=t_min,
+                                          backend=b) - ref).max() for b in ('numba', 'torch')}
+    assert err['numba'] < 2e-4 * scale and err['numba'] <= err['torch']
 
 
 def test_compiled_moments_hand_big_views_to_the_torch_bands(plant_map, monkeypatch):
@@ -290,15 +294,44 @@ def test_compiled_moments_hand_big_views_to_the_torch_bands(plant_map, monkeypat
         position_information(plant_map, cam, T, backend='cuda')
 
 
+def test_compiled_projection_is_splat_project(plant_map):
+    """information_kernels.project against splat.project, float64: the same Gaussians kept
+    (culled behind, beside and beyond the view, faint ones, boxes off the image), in the
+    same depth order, with the same centres, conics, covariances and boxes. (The blocks
+    from the compiled projection, moments and world_blocks are checked against the torch
+    path above.)"""
+    ik = pytest.importorskip('semsafe_ros.render.information_kernels')
+    from semsafe_ros.render.information import _project_compiled
+    from semsafe_ros.render.splat import project
+    cam = PinholeCamera.primesense(80, 60)
+    ts = map_tensors(plant_map, 'cpu', F64)
+    ts['opacity'] = ts['opacity'].clone()
+    ts['opacity'][::5] = 1e-3   # below ALPHA_MIN: culled
+    for eye, near, far in (([0.0, -0.3, -1.6], 0.05, 50.0), ([0.3, 0.0, -0.2], 0.3, 0.9)):
+        T = look_at(eye, [0.0, 0.0, 0.0], up=[0, -1, 0])
+        ref = project(*(ts[k] for k in ('means', 'quats', 'log_scales', 'opacity', 'colors')),
+                      cam, T, near, far, blur=0.5)
+        got = dict(zip(('ids', 'pc', 'mean2d', 'conic', 'cov_cam', 'box', 'R'),
+                       _project_compiled(ik, ts, cam, T, near, far, blur=0.5)))
+        assert 0 < len(got['ids']) < len(plant_map)
+        assert np.array_equal(got['ids'], ref.ids.numpy())
+        assert np.array_equal(got['box'], ref.box.numpy())
+        for name in ('pc', 'mean2d', 'conic', 'cov_cam', 'R'):
+            b = getattr(ref, name).numpy()
+            assert np.allclose(got[name], b, rtol=1e-10, atol=1e-12 * np.abs(b).max()), name
+    with pytest.raises(ValueError, match='near'):
+        _project_compiled(ik, ts, cam, T, 1.0, 0.5)
+
+
 def test_information_warm_up_leaves_nothing_to_compile(plant_map):
     """compile_kernels (scripts/setup.sh, the mapper node at start-up) compiles the one
     signature real views use, float32 or float64 map tensors alike."""
     ik = pytest.importorskip('semsafe_ros.render.information_kernels')
     ik.compile_kernels()
-    before = set(ik.moments.signatures)
-    assert before
+    before = tuple(set(f.signatures) for f in (ik.moments, ik.project, ik.world_blocks))
+    assert all(before)
     cam = PinholeCamera.primesense(80, 60)
     T = look_at([0.0, -0.3, -1.6], [0.0, 0.0, 0.0], up=[0, -1, 0])
     for dt in (torch.float32, F64):
         position_information(plant_map.subset(np.arange(5000)), cam, T, dtype=dt)
-    assert set(ik.moments.signatures) == before
+    assert tuple(set(f.signatures) for f in (ik.moments, ik.project, ik.world_blocks)) == before

@@ -38,6 +38,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from semsafe_ros.compiled import optional_kernels
 from semsafe_ros.map.gaussians import SH_C0, GaussianMap, rotmat_to_quat
 
 log = logging.getLogger(__name__)
@@ -99,8 +100,15 @@ class FusionParams:
     # How the information model sums its per-pair moments: 'numba' (one compiled pass,
     # render/information_kernels.py), 'torch' (row bands), or 'auto' (numba where it imports)
     info_backend: str = 'auto'
+    # How the per-frame passes run (sampling the points, voxel sums and merge, the exported
+    # Gaussians' shapes, which every view's snapshot for the information model needs):
+    # 'numba' (mapping/fusion_kernels.py), 'numpy', or 'auto' (numba where it imports).
+    fusion_backend: str = 'auto'
 
     def __post_init__(self):
+        if self.fusion_backend not in FUSION_BACKENDS:
+            raise ValueError(f'fusion_backend must be one of {FUSION_BACKENDS}, got '
+                             f'{self.fusion_backend!r}')
         if self.info_backend not in ('auto', 'numba', 'torch'):  # (no torch import here)
             raise ValueError(f"info_backend must be 'auto', 'numba' or 'torch', got "
                              f'{self.info_backend!r}')
@@ -154,6 +162,60 @@ def _orthonormal_tangents(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     t1 = np.cross(n, a)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     return t1, np.cross(n, t1)
+
+
+def _surface_shapes(C, nrm, foot, p: FusionParams):
+    """Quaternions (N, 4) and log scales (N, 3) of surface-aligned Gaussians from the
+    points' covariances C (N, 3, 3), unit normals and pixel footprints (numpy; the compiled
+    twin is fusion_kernels.surface_shapes)."""
+    t1, t2 = _orthonormal_tangents(nrm)
+    # Principal axes of the points' spread within the tangent plane.
+    a = np.einsum('ni,nij,nj->n', t1, C, t1)
+    b = np.einsum('ni,nij,nj->n', t1, C, t2)
+    c = np.einsum('ni,nij,nj->n', t2, C, t2)
+    th = 0.5 * np.arctan2(2 * b, a - c)
+    ct, st = np.cos(th)[:, None], np.sin(th)[:, None]
+    e1, e2 = ct * t1 + st * t2, -st * t1 + ct * t2
+    half = 0.5 * (a + c)
+    rad = np.sqrt(np.square(0.5 * (a - c)) + b * b)
+    var1, var2 = np.maximum(half + rad, 0), np.maximum(half - rad, 0)
+    f = p.footprint_scale * foot
+    cap = p.voxel_size
+    s1 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var1), f), 1e-4, cap)
+    s2 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var2), f), 1e-4, cap)
+    s3 = np.maximum(p.thickness_ratio * np.minimum(s1, s2), p.min_thickness)
+    Rm = np.stack([e1, e2, nrm], axis=2)  # columns: tangent, tangent, normal (right-handed)
+    return rotmat_to_quat(Rm), np.log(np.stack([s1, s2, s3], 1))
+
+
+
+def _voxel_sums(inv, m, pts, nrm, nok, col, foot, w):
+    """Per-voxel weight, weighted mean, scatter, normal sum, mean colour and footprint of one
+    frame's points (numpy; the compiled twin is fusion_kernels.voxel_sums)."""
+    def bsum(x):
+        return np.bincount(inv, weights=x, minlength=m)
+    Wb = bsum(w)
+    mb = np.stack([bsum(w * pts[:, a]) for a in range(3)], 1) / Wb[:, None]
+    d = pts - mb[inv]
+    m2b = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            m2b[:, a, b] = m2b[:, b, a] = bsum(w * d[:, a] * d[:, b])
+    wn = w * nok
+    nb = np.stack([bsum(wn * nrm[:, a]) for a in range(3)], 1)
+    cb = np.stack([bsum(w * col[:, a]) for a in range(3)], 1) / Wb[:, None]
+    zb = bsum(w * foot) / Wb  # pixel footprint of the samples
+    return Wb, mb, m2b, nb, cb, zb
+
+FUSION_BACKENDS = ('auto', 'numba', 'numpy')
+
+
+def _fusion_kernels(backend: str):
+    """fusion_kernels where ``backend`` asks for it and numba imports (None: numpy)."""
+    if backend == 'numpy':
+        return None
+    return optional_kernels('semsafe_ros.mapping.fusion_kernels', 'fusion_backend numba',
+                            required=backend == 'numba')
 
 
 class GaussianFusion:
@@ -283,6 +345,14 @@ class GaussianFusion:
     def _sample(self, rgb, D, camera, R, t):
         p = self.params
         k = int(p.pixel_stride)
+        kernels = _fusion_kernels(p.fusion_backend)
+        if kernels is not None and rgb.dtype == np.uint8:
+            *sampled, Z = kernels.sample_points(
+                np.ascontiguousarray(D), np.ascontiguousarray(rgb), k, float(camera.fx),
+                float(camera.fy), float(camera.cx), float(camera.cy), float(p.edge_jump),
+                float(p.depth_sigma0), float(p.depth_sigma2), np.ascontiguousarray(R),
+                np.ascontiguousarray(t))
+            return (*sampled, (Z, np.isfinite(Z)))
         o = k // 2
         Z = D[o::k, o::k].astype(np.float64)
         v = np.arange(o, D.shape[0], k, dtype=np.float64)[:, None]
@@ -334,20 +404,12 @@ class GaussianFusion:
         keys = voxel_keys(pts, p.voxel_size)
         uk, inv = np.unique(keys, return_inverse=True)
         m = len(uk)
-
-        def bsum(x):
-            return np.bincount(inv, weights=x, minlength=m)
-        Wb = bsum(w)
-        mb = np.stack([bsum(w * pts[:, a]) for a in range(3)], 1) / Wb[:, None]
-        d = pts - mb[inv]
-        m2b = np.empty((m, 3, 3))
-        for a in range(3):
-            for b in range(a, 3):
-                m2b[:, a, b] = m2b[:, b, a] = bsum(w * d[:, a] * d[:, b])
-        wn = w * nok
-        nb = np.stack([bsum(wn * nrm[:, a]) for a in range(3)], 1)
-        cb = np.stack([bsum(w * col[:, a]) for a in range(3)], 1) / Wb[:, None]
-        zb = bsum(w * foot) / Wb  # pixel footprint of the samples
+        kernels = _fusion_kernels(p.fusion_backend)
+        if kernels is not None:
+            Wb, mb, m2b, nb, cb, zb = kernels.voxel_sums(
+                np.ascontiguousarray(inv, dtype=np.int64), m, pts, nrm, nok, col, foot, w)
+        else:
+            Wb, mb, m2b, nb, cb, zb = _voxel_sums(inv, m, pts, nrm, nok, col, foot, w)
 
         # Voxels held by the prior layer are already mapped.
         if len(self._prior_keys):
@@ -356,7 +418,12 @@ class GaussianFusion:
         idx = self._lookup(uk)
         old = idx >= 0
         s = self.s
-        if old.any():
+        if old.any() and kernels is not None:
+            kernels.merge_voxels(idx[old], np.nonzero(old)[0], Wb, mb, m2b, nb, cb, zb, s['w'],
+                                 s['mean'], s['m2'], s['nsum'], s['rgb'], s['foot'], s['lo'],
+                                 s['hits'], float(p.max_weight), float(p.log_odds_hit),
+                                 float(p.log_odds_max))
+        elif old.any():
             i = idx[old]
             Wa, Wn = s['w'][i], Wb[old]
             Wt = Wa + Wn
@@ -578,36 +645,29 @@ class GaussianFusion:
             g.info = np.zeros((0, 3, 3))
             g.normals = np.zeros((0, 3))
             return g
-        C = s['m2'] / s['w'][:, None, None]
         nrm = s['nsum'].copy()
         nl = np.linalg.norm(nrm, axis=1)
         weak = nl < 1e-9 * np.maximum(s['w'], 1e-12)
         if weak.any():  # no image normal: flattest direction of the points (eigh is costly)
-            nrm[weak] = np.linalg.eigh(C[weak])[1][:, :, 0]
+            nrm[weak] = np.linalg.eigh(s['m2'][weak] / s['w'][weak, None, None])[1][:, :, 0]
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-        t1, t2 = _orthonormal_tangents(nrm)
-        # Principal axes of the points' spread within the tangent plane.
-        a = np.einsum('ni,nij,nj->n', t1, C, t1)
-        b = np.einsum('ni,nij,nj->n', t1, C, t2)
-        c = np.einsum('ni,nij,nj->n', t2, C, t2)
-        th = 0.5 * np.arctan2(2 * b, a - c)
-        ct, st = np.cos(th)[:, None], np.sin(th)[:, None]
-        e1, e2 = ct * t1 + st * t2, -st * t1 + ct * t2
-        half = 0.5 * (a + c)
-        rad = np.sqrt(np.square(0.5 * (a - c)) + b * b)
-        var1, var2 = np.maximum(half + rad, 0), np.maximum(half - rad, 0)
-        foot = p.footprint_scale * s['foot']
-        cap = p.voxel_size
-        s1 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var1), foot), 1e-4, cap)
-        s2 = np.clip(np.maximum(p.tangent_scale * np.sqrt(var2), foot), 1e-4, cap)
-        s3 = np.maximum(p.thickness_ratio * np.minimum(s1, s2), p.min_thickness)
-        Rm = np.stack([e1, e2, nrm], axis=2)  # columns: tangent, tangent, normal (right-handed)
         info = s['info'].copy() if 'info' in s else np.zeros((n, 3, 3))
-        if 'info' in s and p.tangent_position_std > 0:
-            tang = np.eye(3)[None] - nrm[:, :, None] * nrm[:, None, :]
-            info += tang / p.tangent_position_std ** 2
-        return GaussianMap(means=s['mean'].copy(), quats=rotmat_to_quat(Rm),
-                           log_scales=np.log(np.stack([s1, s2, s3], 1)),
+        tangent_info = 1.0 / p.tangent_position_std ** 2 \
+            if 'info' in s and p.tangent_position_std > 0 else 0.0
+        kernels = _fusion_kernels(p.fusion_backend)
+        if kernels is not None:
+            quats, log_scales = np.empty((n, 4)), np.empty((n, 3))
+            kernels.surface_shapes(np.ascontiguousarray(s['m2'], dtype=np.float64),
+                                   np.ascontiguousarray(s['w'], dtype=np.float64), nrm,
+                                   np.ascontiguousarray(s['foot'], dtype=np.float64),
+                                   float(p.tangent_scale), float(p.footprint_scale),
+                                   float(p.voxel_size), float(p.thickness_ratio),
+                                   float(p.min_thickness), tangent_info, quats, log_scales, info)
+        else:
+            quats, log_scales = _surface_shapes(s['m2'] / s['w'][:, None, None], nrm, s['foot'], p)
+            if tangent_info > 0:
+                info += tangent_info * (np.eye(3)[None] - nrm[:, :, None] * nrm[:, None, :])
+        return GaussianMap(means=s['mean'].copy(), quats=quats, log_scales=log_scales,
                            opacity_logits=s['lo'].copy(),
                            f_dc=(np.clip(s['rgb'], 0, 1) - 0.5) / SH_C0,
                            normals=nrm, info=info)

@@ -36,8 +36,9 @@ import torch
 from semsafe_ros.compiled import optional_kernels
 
 from .camera import PinholeCamera
-from .splat import (DEFAULT_MAX_PAIRS, T_MIN, Projected, band_pairs, gather, map_tensors, project,
-                    render, row_bands, segment_cumsum, segment_sum)
+from .splat import (DEFAULT_BLUR, DEFAULT_MAX_PAIRS, T_MIN, Projected, band_pairs,
+                    check_render_inputs, gather, map_tensors, pose_tensor, project, render,
+                    row_bands, segment_cumsum, segment_sum)
 
 
 @dataclass
@@ -365,6 +366,14 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     dt, dev = ts['means'].dtype, ts['means'].device
     bg = _bg(background, dt, dev)
     ctx = torch.enable_grad() if differentiable else torch.no_grad()
+    sensed = noise.use_color or noise.use_depth
+    kernel = (_moments_kernel(backend == 'numba')
+              if sensed and not differentiable and dev.type == 'cpu' and backend != 'torch'
+              else None)
+    H = None if kernel is None else _information_compiled(
+        kernel, ts, n, camera, cam_to_world, noise, bg, t_min, max_pairs, near, far, **kw)
+    if H is not None:
+        return H if ids is None else H[_checked_ids(ids, n)]
     with ctx:
         proj = project(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'],
                        camera, cam_to_world, near, far, **kw)
@@ -374,11 +383,7 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         def band(rows):
             bp = band_pairs(proj, rows[0], rows[1], t_min)
             return None if bp is None else (bp.live_pairs(bp.k)[0], _band_moments(bp, noise, bg, cz))
-        sensed = noise.use_color or noise.use_depth
-        compiled = (sensed and not differentiable and dev.type == 'cpu' and backend != 'torch'
-                    and _moments_compiled(_moments_kernel(backend == 'numba'), proj, cz, noise,
-                                          bg, t_min, max_pairs, E))
-        if sensed and not compiled:
+        if sensed:
             if threads > 1 and not differentiable:
                 wdt = (proj.box[:, 1] - proj.box[:, 0] + 1) * (proj.box[:, 3] - proj.box[:, 2] + 1)
                 per = min(max_pairs, int(wdt.sum()) // int(threads) + 1)
@@ -396,10 +401,7 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
         H = torch.zeros(9, n, dtype=dt, device=dev).index_add(1, proj.ids, Hw.reshape(9, -1))
         H = H.T.reshape(n, 3, 3)
         if ids is not None:
-            idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())
-            if idx.size and (idx.min() < -n or idx.max() >= n):
-                raise ValueError(f'position_information: ids out of range for {n} Gaussians')
-            H = H[torch.as_tensor(idx, device=dev)]
+            H = H[torch.as_tensor(_checked_ids(ids, n), device=dev)]
     if differentiable:
         return H
     return H.double().cpu().numpy()
@@ -413,30 +415,68 @@ def _moments_kernel(required: bool):
                             'information backend numba', required)
 
 
-def _moments_compiled(kernel, proj: Projected, cz, noise: SensorNoise, bg, t_min, max_pairs,
-                      E) -> bool:
-    """Add the moment sums of every live pair to E through the compiled kernel; False when
-    there is no kernel or the boxes hold more than ``max_pairs`` pairs (the torch bands then
-    bound the memory)."""
-    if kernel is None:
-        return False
-    def rows(x, dt=np.float64):   # (components, K), each row contiguous
-        return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=dt)
-    mx, my = rows(proj.mean2d.T)
-    ca, cb, cc = rows(proj.conic.T)
-    x0, x1, y0, y1 = rows(proj.box.T, np.int64)
+def _checked_ids(ids, n: int) -> np.ndarray:
+    idx = np.ascontiguousarray(np.asarray(ids, dtype=np.int64).ravel())
+    if idx.size and (idx.min() < -n or idx.max() >= n):
+        raise ValueError(f'position_information: ids out of range for {n} Gaussians')
+    return idx
+
+
+def _project_compiled(kernel, ts, camera: PinholeCamera, cam_to_world, near, far,
+                      blur=DEFAULT_BLUR):
+    """:func:`.splat.project` by the compiled kernel, float64 numpy: (ids, pc, mean2d,
+    conic, cov_cam, box, R) of the projected Gaussians, front to back."""
+    check_render_inputs(ts['means'], ts['quats'], ts['log_scales'], ts['opacity'], ts['colors'])
+    if not (0 < near < far):
+        raise ValueError(f'need 0 < near < far, got near={near}, far={far}')
+    T = pose_tensor(cam_to_world, torch.float64, ts['means'].device).detach().numpy()
+    R = np.ascontiguousarray(T[:3, :3])
+    return kernel.project(
+        _f64(ts['means']), _f64(ts['quats']), _f64(ts['log_scales']), _f64(ts['opacity']), R,
+        np.ascontiguousarray(T[:3, 3]), float(camera.fx), float(camera.fy), float(camera.cx),
+        float(camera.cy), int(camera.width), int(camera.height), float(near), float(far),
+        float(blur)) + (R,)
+
+
+def _f64(x: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
+
+
+def _information_compiled(kernel, ts, n: int, camera: PinholeCamera, cam_to_world,
+                          noise: SensorNoise, bg, t_min, max_pairs, near, far, **kw):
+    """The blocks (n, 3, 3) of :func:`position_information` by the compiled kernels, float64
+    from projection to world frame: project, the moment sums per Gaussian, the blocks. None
+    when the boxes hold more than ``max_pairs`` pairs (the torch bands then bound the
+    memory). The torch projection and per-Gaussian algebra were about 40% of an ICL view's
+    time around the compiled moment sums (their ~100 small ops per call)."""
+    ids, pc, mean2d, conic, cov, box, R = _project_compiled(kernel, ts, camera, cam_to_world,
+                                                            near, far, **kw)
+    K = len(ids)
+    H = np.zeros((n, 3, 3))
+    if K == 0:
+        return H
+
+    def rows(x):   # (K, c) -> c contiguous rows
+        return tuple(np.ascontiguousarray(c) for c in x.T)
+    col = _f64(ts['colors'])[ids]
     bg0, bg1, bg2 = (float(v) for v in bg)
-    En = np.zeros(E.shape[::-1])    # (K, NUM_MOMENTS): the kernel adds a Gaussian's together
-    cam = proj.camera
+    E = np.zeros((K, NUM_MOMENTS))   # the kernel adds a Gaussian's sums together
     done = kernel.moments(
-        mx, my, ca, cb, cc, rows(proj.opacity), x0, x1, y0, y1, *rows(cz),
-        int(cam.width), int(cam.height), float(t_min), bool(noise.use_color),
-        bool(noise.use_depth), bg0, bg1, bg2, 1.0 / float(noise.color_sigma) ** 2,
-        float(noise.depth_alpha_min), float(noise.depth_sigma0), float(noise.depth_sigma_quad),
-        int(max_pairs), En)
-    if done:
-        E += torch.from_numpy(En.T).to(E.dtype)
-    return bool(done)
+        *rows(mean2d), *rows(conic), _f64(ts['opacity'])[ids], *rows(box), *rows(col),
+        np.ascontiguousarray(pc[:, 2]), int(camera.width), int(camera.height), float(t_min),
+        bool(noise.use_color), bool(noise.use_depth), bg0, bg1, bg2,
+        1.0 / float(noise.color_sigma) ** 2, float(noise.depth_alpha_min),
+        float(noise.depth_sigma0), float(noise.depth_sigma_quad), int(max_pairs), E)
+    if not done:
+        return None
+    Hw = np.empty((K, 3, 3))
+    kernel.world_blocks(pc, conic, cov, E, float(camera.fx), float(camera.fy), R, _MMT_ARRAY,
+                        Hw)
+    H[ids] = Hw
+    return H
+
+
+_MMT_ARRAY = np.array(_MMT, dtype=np.int64)
 
 
 _POOL = {}

@@ -21,6 +21,7 @@ from numba import njit
 
 from .splat import ALPHA_MAX, ALPHA_MIN
 
+
 @njit(cache=True, nogil=True)
 def moments(mx, my, ca, cb, cc, op, x0, x1, y0, y1, c0, c1, c2, z, W, H, t_min,
             use_color, use_depth, bg0, bg1, bg2, inv_color_var, depth_alpha_min, ds0, dsq,
@@ -169,6 +170,167 @@ def moments(mx, my, ca, cb, cc, op, x0, x1, y0, y1, c0, c1, c2, z, W, H, t_min,
             Sc2 += wq * c2[k]
             Sz += wq * z[k]
     return True
+
+
+@njit(cache=True, nogil=True)
+def project(means, quats, log_scales, opacity, R, t, fx, fy, cx, cy, W, H, near, far, blur):
+    """:func:`.splat.project` without gradients: the same cull, EWA projection, depth sort
+    (stable) and pixel boxes, in one pass per Gaussian, float64. Returns (ids, pc, mean2d,
+    conic, cov_cam, box) of the K projected Gaussians, front to back."""
+    N = means.shape[0]
+    lim_x = 1.3 * max(cx + 0.5, W - 0.5 - cx) / fx
+    lim_y = 1.3 * max(cy + 0.5, H - 0.5 - cy) / fy
+    cand = np.empty(N, np.int64)
+    cz = np.empty(N)
+    m = 0
+    for i in range(N):   # the conservative cull of splat.project
+        d0, d1, d2 = means[i, 0] - t[0], means[i, 1] - t[1], means[i, 2] - t[2]
+        x = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
+        y = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
+        z = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
+        if not (z > near and z < far and opacity[i] >= ALPHA_MIN):
+            continue
+        r3 = 3.5 * math.exp(max(log_scales[i, 0], log_scales[i, 1], log_scales[i, 2]))
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        ru = fx * r3 / z + 1.0
+        rv = fy * r3 / z + 1.0
+        if (u + ru >= -0.5 and u - ru <= W - 0.5 and v + rv >= -0.5 and v - rv <= H - 0.5
+                and abs(x / z) <= lim_x and abs(y / z) <= lim_y):
+            cand[m] = i
+            cz[m] = z
+            m += 1
+    order = np.argsort(cz[:m], kind='mergesort')
+    ids = np.empty(m, np.int64)
+    pc = np.empty((m, 3))
+    mean2d = np.empty((m, 2))
+    conic = np.empty((m, 3))
+    cov = np.empty((m, 3, 3))
+    box = np.empty((m, 4), np.int64)
+    Wg = np.empty((3, 3))
+    K = 0
+    for r in range(m):
+        i = cand[order[r]]
+        d0, d1, d2 = means[i, 0] - t[0], means[i, 1] - t[1], means[i, 2] - t[2]
+        x = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
+        y = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
+        z = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        g00, g01, g02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+        g10, g11, g12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        g20, g21, g22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        for a in range(3):   # Wg = R^T Rg: the Gaussian's axes in the camera frame
+            Wg[a, 0] = R[0, a] * g00 + R[1, a] * g10 + R[2, a] * g20
+            Wg[a, 1] = R[0, a] * g01 + R[1, a] * g11 + R[2, a] * g21
+            Wg[a, 2] = R[0, a] * g02 + R[1, a] * g12 + R[2, a] * g22
+        e0 = math.exp(2.0 * log_scales[i, 0])
+        e1 = math.exp(2.0 * log_scales[i, 1])
+        e2 = math.exp(2.0 * log_scales[i, 2])
+        for a in range(3):
+            for b in range(a, 3):
+                c = Wg[a, 0] * e0 * Wg[b, 0] + Wg[a, 1] * e1 * Wg[b, 1] + Wg[a, 2] * e2 * Wg[b, 2]
+                cov[K, a, b] = c
+                cov[K, b, a] = c
+        s00, s01, s02 = cov[K, 0, 0], cov[K, 0, 1], cov[K, 0, 2]
+        s11, s12, s22 = cov[K, 1, 1], cov[K, 1, 2], cov[K, 2, 2]
+        iz = 1.0 / z
+        ja, jb, jc, jd = fx * iz, -fx * x * iz * iz, fy * iz, -fy * y * iz * iz
+        ca = ja * (ja * s00 + 2.0 * jb * s02) + jb * jb * s22 + blur
+        cb = ja * (jc * s01 + jd * s02) + jb * (jc * s12 + jd * s22)
+        cc = jc * (jc * s11 + 2.0 * jd * s12) + jd * jd * s22 + blur
+        det = max(ca * cc - cb * cb, 1e-12)
+        mx = fx * x * iz + cx
+        my = fy * y * iz + cy
+        kk = math.sqrt(2.0 * math.log(max(min(opacity[i], ALPHA_MAX) / ALPHA_MIN, 1.0)))
+        rx = kk * math.sqrt(ca)
+        ry = kk * math.sqrt(cc)
+        x0 = max(math.ceil(mx - rx), 0.0)
+        x1 = min(math.floor(mx + rx), W - 1.0)
+        y0 = max(math.ceil(my - ry), 0.0)
+        y1 = min(math.floor(my + ry), H - 1.0)
+        if not (x0 <= x1 and y0 <= y1):
+            continue   # (the row K is overwritten by the next one)
+        ids[K] = i
+        pc[K, 0], pc[K, 1], pc[K, 2] = x, y, z
+        mean2d[K, 0], mean2d[K, 1] = mx, my
+        conic[K, 0], conic[K, 1], conic[K, 2] = cc / det, -cb / det, ca / det
+        box[K, 0], box[K, 1], box[K, 2], box[K, 3] = int(x0), int(x1), int(y0), int(y1)
+        K += 1
+    return ids[:K], pc[:K], mean2d[:K], conic[:K], cov[:K], box[:K]
+
+
+@njit(cache=True, nogil=True)
+def world_blocks(pc, conic, cov, E, fx, fy, R, mmt, Hw):
+    """Fill ``Hw`` (K, 3, 3) with the world-frame blocks ``R Hc R^T`` of the summed moments
+    ``E`` (K, NUM_MOMENTS): Hc = C^T M C + (C^T b) e_z^T + e_z (b^T C) + E_zz e_z e_z^T, C
+    the (5, 3) gradient coefficients of information._alpha_coefficients and M the (5, 5)
+    moment matrix (``mmt`` indexes E), as information._blocks_from_moments."""
+    K = pc.shape[0]
+    nh = 12
+    L = np.empty((3, 2))
+    G = np.empty((3, 2))
+    C = np.empty((5, 3))
+    M = np.empty((5, 5))
+    MC = np.empty((5, 3))
+    Hc = np.empty((3, 3))
+    A = np.empty((3, 3))
+    for k in range(K):
+        x, y, z = pc[k, 0], pc[k, 1], pc[k, 2]
+        q0, q1, q2 = conic[k, 0], conic[k, 1], conic[k, 2]
+        iz = 1.0 / z
+        iz2 = iz * iz
+        # L = J^T Q: d alpha / d p through the projected centre
+        L[0, 0], L[0, 1] = fx * iz * q0, fx * iz * q1
+        L[1, 0], L[1, 1] = fy * iz * q1, fy * iz * q2
+        L[2, 0] = -(fx * x * q0 + fy * y * q1) * iz2
+        L[2, 1] = -(fx * x * q1 + fy * y * q2) * iz2
+        for a in range(3):   # Sigma_c L
+            for c in range(2):
+                G[a, c] = cov[k, a, 0] * L[0, c] + cov[k, a, 1] * L[1, c] + cov[k, a, 2] * L[2, c]
+        for j in range(3):
+            C[0, j] = L[j, 0]
+            C[1, j] = L[j, 1]
+        # through the conic's change with J: quadratic in the pixel offset
+        s0 = -fx * iz2
+        C[2, 0], C[3, 0], C[4, 0] = q0 * G[2, 0] * s0, (q0 * G[2, 1] + q1 * G[2, 0]) * s0, q1 * G[2, 1] * s0
+        s1 = -fy * iz2
+        C[2, 1], C[3, 1], C[4, 1] = q1 * G[2, 0] * s1, (q1 * G[2, 1] + q2 * G[2, 0]) * s1, q2 * G[2, 1] * s1
+        h0, h1 = 2.0 * x * iz, 2.0 * y * iz
+        p0, p1 = h0 * G[2, 0] - G[0, 0], h0 * G[2, 1] - G[0, 1]
+        r0, r1 = h1 * G[2, 0] - G[1, 0], h1 * G[2, 1] - G[1, 1]
+        C[2, 2] = (q0 * p0 * fx + q1 * r0 * fy) * iz2
+        C[3, 2] = ((q0 * p1 + q1 * p0) * fx + (q1 * r1 + q2 * r0) * fy) * iz2
+        C[4, 2] = (q1 * p1 * fx + q2 * r1 * fy) * iz2
+        for a in range(5):
+            for b in range(5):
+                M[a, b] = E[k, mmt[a, b]]
+        for a in range(5):
+            for j in range(3):
+                acc = 0.0
+                for b in range(5):
+                    acc += M[a, b] * C[b, j]
+                MC[a, j] = acc
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for a in range(5):
+                    acc += C[a, i] * MC[a, j]
+                Hc[i, j] = acc
+        for i in range(3):
+            cb = 0.0
+            for a in range(5):
+                cb += C[a, i] * E[k, nh + a]
+            Hc[i, 2] += cb
+            Hc[2, i] += cb
+        Hc[2, 2] += E[k, nh + 5]
+        for i in range(3):   # camera -> world: R Hc R^T
+            for j in range(3):
+                A[i, j] = Hc[i, 0] * R[j, 0] + Hc[i, 1] * R[j, 1] + Hc[i, 2] * R[j, 2]
+        for i in range(3):
+            for j in range(3):
+                Hw[k, i, j] = R[i, 0] * A[0, j] + R[i, 1] * A[1, j] + R[i, 2] * A[2, j]
 
 
 def compile_kernels() -> float:

@@ -120,7 +120,7 @@ def _rotmat_rows(q: torch.Tensor) -> torch.Tensor:
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=0).view(3, 3, -1)
 
 
-def _check_inputs(means, quats, log_scales, opacity, colors):
+def check_render_inputs(means, quats, log_scales, opacity, colors):
     n = means.shape[0]
     shapes = {'means': (means, (n, 3)), 'quats': (quats, (n, 4)), 'log_scales': (log_scales, (n, 3)),
               'opacity': (opacity, (n,)), 'colors': (colors, (n, 3))}
@@ -136,7 +136,7 @@ def _check_inputs(means, quats, log_scales, opacity, colors):
 def project(means, quats, log_scales, opacity, colors, camera: PinholeCamera, cam_to_world,
             near=0.05, far=50.0, blur=DEFAULT_BLUR) -> Projected:
     """Cull, EWA-project and depth-sort; differentiable w.r.t. all inputs and the pose."""
-    _check_inputs(means, quats, log_scales, opacity, colors)
+    check_render_inputs(means, quats, log_scales, opacity, colors)
     if not (0 < near < far):
         raise ValueError(f'need 0 < near < far, got near={near}, far={far}')
     dtype, device = means.dtype, means.device

@@ -109,15 +109,16 @@ class GaussianMapperNode(Node):
                 raise FileNotFoundError(f'prior_map {P["prior_map"]!r} not found')
             self.fusion.load_prior(read_ply(P['prior_map']))
         self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
-        if P['information']:
-            # the information model's compiled moment sums: loaded (or compiled) now, not in
-            # the first view (numba holds the GIL while it compiles)
-            try:
-                from ..render.information_kernels import compile_kernels
-            except ImportError:
-                pass   # no numba: the torch path
-            else:
-                self.get_logger().info(f'information kernel ready in {compile_kernels():.1f} s')
+        # The compiled kernels of the Gaussians' shapes and of the information model: loaded
+        # (or compiled) now, not in the first frame (numba holds the GIL while it compiles).
+        try:
+            from ..mapping.fusion_kernels import compile_kernels as shape_kernels
+            from ..render.information_kernels import compile_kernels as info_kernels
+        except ImportError:
+            pass   # no numba: the numpy and torch paths
+        else:
+            seconds = shape_kernels() + (info_kernels() if P['information'] else 0.0)
+            self.get_logger().info(f'compiled kernels ready in {seconds:.1f} s')
         # Checked now; the refiner (and torch, to resolve auto) starts with the first frame,
         # so that start-up stays as fast as without refinement.
         self.refine_params = _refine_params(P)
