@@ -20,6 +20,8 @@ gaussian_mapper:
     information: true
     information_every: 10
     tangent_position_std: 0.0   # > 0: bound on a fused Gaussian's in-plane position std
+    fusion_backend: auto   # per-frame fusion passes: auto (numba where it imports), numba, numpy
+    info_backend: auto     # information model: auto (numba where it imports), numba, torch
     prior_map: ''
     save_path: gaussian_map.ply
     refine:                # photometric refinement (semsafe_ros.mapping.refine)

@@ -126,11 +126,15 @@ def test_node_help_lists_its_parameters_and_exits(exe):
     assert 'use_sim_time' not in out.stdout
 
 
-def test_barrier_node_refuses_an_unknown_backend_in_one_line():
+@pytest.mark.parametrize('exe, param, message', [
+    ('barrier_node', 'backend', "backend must be one of ('auto', 'numba', 'numpy')"),
+    ('gaussian_mapper', 'fusion_backend', "fusion_backend must be one of ('auto', 'numba', 'numpy')"),
+    ('gaussian_mapper', 'info_backend', "info_backend must be 'auto', 'numba' or 'torch'")])
+def test_nodes_refuse_an_unknown_backend_in_one_line(exe, param, message):
     import pathlib
-    out = subprocess.run([str(pathlib.Path(sys.executable).parent / 'barrier_node'),
-                          '--ros-args', '-p', 'backend:=cuda'],
+    out = subprocess.run([str(pathlib.Path(sys.executable).parent / exe),
+                          '--ros-args', '-p', f'{param}:=cuda'],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 1, out.stderr
-    assert "backend must be one of ('auto', 'numba', 'numpy')" in out.stderr
+    assert message in out.stderr
     assert 'Traceback' not in out.stderr, out.stderr

@@ -82,6 +82,10 @@ class GaussianMapperNode(Node):
         P['information_every'] = declare(self, 'information_every', 10, 'accumulate H_i on '
                                          'every k-th fused frame (about 3x the cost of a fusion '
                                          'step on 2 CPU cores, docs/BENCHMARKS.md)', 1, 10000)
+        P['fusion_backend'] = declare(self, 'fusion_backend', 'auto', 'per-frame fusion '
+                                      'passes: auto (compiled where numba imports), numba, numpy')
+        P['info_backend'] = declare(self, 'info_backend', 'auto', 'information model: auto '
+                                    '(compiled where numba imports), numba, torch')
         P['prior_map'] = declare(self, 'prior_map', '', 'PLY to start from ("" = empty)')
         P['save_path'] = declare(self, 'save_path', 'gaussian_map.ply', 'where ~/save_map '
                                  'writes the PLY')
@@ -102,22 +106,26 @@ class GaussianMapperNode(Node):
             voxel_size=P['voxel_size'], pixel_stride=P['pixel_stride'],
             min_depth=P['min_depth'], max_depth=P['max_depth'],
             depth_scale=P['depth_scale'], max_gaussians=P['max_gaussians'],
-            information=P['information'], tangent_position_std=P['tangent_position_std']))
+            information=P['information'], tangent_position_std=P['tangent_position_std'],
+            fusion_backend=P['fusion_backend'], info_backend=P['info_backend']))
         if P['prior_map']:
             from ..map.ply import read_ply
             if not os.path.isfile(P['prior_map']):
                 raise FileNotFoundError(f'prior_map {P["prior_map"]!r} not found')
             self.fusion.load_prior(read_ply(P['prior_map']))
         self.base_T_cam = extrinsic_matrix(P['camera_extrinsic'])
-        # The compiled kernels of the Gaussians' shapes and of the information model: loaded
-        # (or compiled) now, not in the first frame (numba holds the GIL while it compiles).
+        # The compiled fusion passes and information model: loaded (or compiled) now, not in
+        # the first frame (numba holds the GIL while it compiles).
         try:
-            from ..mapping.fusion_kernels import compile_kernels as shape_kernels
+            from ..mapping.fusion_kernels import compile_kernels as fusion_kernels
             from ..render.information_kernels import compile_kernels as info_kernels
         except ImportError:
-            pass   # no numba: the numpy and torch paths
+            if 'numba' in (P['fusion_backend'], P['info_backend']):
+                raise   # asked for by name: say so now, not at the first frame
         else:
-            seconds = shape_kernels() + (info_kernels() if P['information'] else 0.0)
+            seconds = ((fusion_kernels() if P['fusion_backend'] != 'numpy' else 0.0)
+                       + (info_kernels() if P['information'] and P['info_backend'] != 'torch'
+                          else 0.0))
             self.get_logger().info(f'compiled kernels ready in {seconds:.1f} s')
         # Checked now; the refiner (and torch, to resolve auto) starts with the first frame,
         # so that start-up stays as fast as without refinement.
