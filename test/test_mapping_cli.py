@@ -93,3 +93,22 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     rc, _, err = _run(capsys, ['label', '--map', str(tmp_path / 'none.ply'), '--labels', 'x*.png',
                                '--out', 'o.ply'])
     assert rc == 1 and err.count('\n') == 1
+
+
+def test_bench_mapping_speed_runs_with_each_fusion_backend(icl_dir, capsys):
+    """`semsafe bench mapping --speed-only` (the command behind the mapper's frame rates,
+    also run by scripts/bench_ab.sh): every speed run reports, and the compiled and numpy
+    fusion passes build the same number of Gaussians."""
+    gaussians = {}
+    for backend in ('numpy', 'numba'):
+        rc, stdout, err = _run(capsys, ['bench', 'mapping', '--data', str(icl_dir), '--speed-only',
+                                        '--max-frames', '3', '--fusion-backend', backend,
+                                        '--json'])
+        assert rc == 0, err
+        d = json.loads(stdout)
+        assert d['params']['fusion_backend'] == backend
+        runs = ('without_info', 'with_info', 'with_info_in_line', 'with_info_every_5')
+        assert all(d[r]['frames'] == 3 and d[r]['fps'] > 0 for r in runs)
+        assert d['with_info']['info_compute_seconds_per_frame'] > 0
+        gaussians[backend] = {d[r]['gaussians'] for r in runs}
+    assert gaussians['numpy'] == gaussians['numba'] and len(gaussians['numpy']) == 1

@@ -37,8 +37,11 @@ def add_parser(sub):
     p.add_argument('--max-frames', type=int, default=None,
                    help='map only the first N frames of the sequence in the speed runs')
     p.add_argument('--info-backend', default='auto', choices=('auto', 'numba', 'torch'),
-                   help="the information model's moment sums (FusionParams.info_backend; "
-                        'default auto: numba where it imports)')
+                   help="the information model (FusionParams.info_backend; default auto: "
+                        'numba where it imports)')
+    p.add_argument('--fusion-backend', default='auto', choices=('auto', 'numba', 'numpy'),
+                   help="the fusion's per-frame passes (FusionParams.fusion_backend; default "
+                        'auto: numba where it imports)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.set_defaults(func=run)
     return p
@@ -115,7 +118,8 @@ def run(args):
                        str(data / 'trajectory.log'))
     cam = PinholeCamera.primesense()
     out = {'machine': _machine(), 'sequence': str(data), 'stride': args.stride,
-           'params': FusionParams().__dict__}
+           'params': {**FusionParams().__dict__, 'info_backend': args.info_backend,
+                      'fusion_backend': args.fusion_backend}}
 
     def mb(g):
         return sum(getattr(g, n).nbytes for n in g.array_names() if getattr(g, n) is not None) / 2**20
@@ -129,7 +133,8 @@ def run(args):
             continue
         fusion, st = map_sequence(seq, cam, FusionParams(information=info, info_every=every,
                                                          info_async=pipelined,
-                                                         info_backend=args.info_backend),
+                                                         info_backend=args.info_backend,
+                                                         fusion_backend=args.fusion_backend),
                                   args.stride,
                                   max_frames=args.max_frames)
         runs[name] = (fusion, st)

@@ -27,6 +27,10 @@ Exported Gaussians are surface-aligned: the normal axis is thin, the two
 tangent axes follow the spread of the points seen in the voxel, floored by the
 pixel footprint at the depth they were seen from and capped by the voxel.
 The opacity logit *is* the occupancy log-odds.
+
+Steps 1-3 and the export's shapes run as compiled passes where numba imports
+(``fusion_backend``, :mod:`.fusion_kernels`); the numpy code here is their
+reference and the fallback.
 """
 from __future__ import annotations
 
@@ -188,7 +192,6 @@ def _surface_shapes(C, nrm, foot, p: FusionParams):
     return rotmat_to_quat(Rm), np.log(np.stack([s1, s2, s3], 1))
 
 
-
 def _voxel_sums(inv, m, pts, nrm, nok, col, foot, w):
     """Per-voxel weight, weighted mean, scatter, normal sum, mean colour and footprint of one
     frame's points (numpy; the compiled twin is fusion_kernels.voxel_sums)."""
@@ -206,6 +209,7 @@ def _voxel_sums(inv, m, pts, nrm, nok, col, foot, w):
     cb = np.stack([bsum(w * col[:, a]) for a in range(3)], 1) / Wb[:, None]
     zb = bsum(w * foot) / Wb  # pixel footprint of the samples
     return Wb, mb, m2b, nb, cb, zb
+
 
 FUSION_BACKENDS = ('auto', 'numba', 'numpy')
 
