@@ -261,6 +261,17 @@ def project(means, quats, log_scales, opacity, R, t, fx, fy, cx, cy, W, H, near,
     return ids[:K], pc[:K], mean2d[:K], conic[:K], cov[:K], box[:K]
 
 
+@njit(cache=True, nogil=True, inline='always')
+def _transpose_times(A, B, out):
+    """out = A^T B for small dense matrices."""
+    for i in range(A.shape[1]):
+        for j in range(B.shape[1]):
+            acc = 0.0
+            for a in range(A.shape[0]):
+                acc += A[a, i] * B[a, j]
+            out[i, j] = acc
+
+
 @njit(cache=True, nogil=True)
 def world_blocks(pc, conic, cov, E, fx, fy, R, mmt, Hw):
     """Fill ``Hw`` (K, 3, 3) with the world-frame blocks ``R Hc R^T`` of the summed moments
@@ -306,18 +317,8 @@ def world_blocks(pc, conic, cov, E, fx, fy, R, mmt, Hw):
         for a in range(5):
             for b in range(5):
                 M[a, b] = E[k, mmt[a, b]]
-        for a in range(5):
-            for j in range(3):
-                acc = 0.0
-                for b in range(5):
-                    acc += M[a, b] * C[b, j]
-                MC[a, j] = acc
-        for i in range(3):
-            for j in range(3):
-                acc = 0.0
-                for a in range(5):
-                    acc += C[a, i] * MC[a, j]
-                Hc[i, j] = acc
+        _transpose_times(M, C, MC)    # M C (M is symmetric)
+        _transpose_times(C, MC, Hc)   # C^T M C
         for i in range(3):
             cb = 0.0
             for a in range(5):
