@@ -117,16 +117,20 @@ class QpResult:
 
 
 def _finite(*arrays) -> bool:
-    # called several times a step on a handful of numbers: plain floats through math, arrays
-    # through the ufunc and the method (np.all's dispatch wrapper costs more than the test)
+    # Called several times a step on a handful of numbers, so the test is one BLAS dot per
+    # array (a ufunc reduction costs ~7 us of dispatch each): a . a is finite iff every
+    # entry is finite and below ~1e154 in magnitude; larger entries are no physical state,
+    # gradient or input either, and fail the check (a safe stop) like NaN and inf.
     for a in arrays:
         if a is None:
             continue
         if isinstance(a, float):
             if not math.isfinite(a):
                 return False
-        elif not np.isfinite(np.asarray(a, dtype=float)).all():
-            return False
+        else:
+            v = np.asarray(a, dtype=float).ravel()
+            if not math.isfinite(v.dot(v)):
+                return False
     return True
 
 
