@@ -4,15 +4,14 @@ Gaussians' shapes on export.
 
 Each replaces a few dozen numpy passes over a frame's points or the Gaussians in view
 (fancy indexing, (N, 3, 3) einsums, masks), whose per-call cost filled the mapping thread
-(about 40 ms per ICL frame with the view snapshot for the information model). numpy
+(scripts/bench_fusion_passes.py times both paths on an ICL frame). numpy
 divides by zero into inf and NaN, so the kernels do too (``error_model='numpy'``).
 
 Exporting a fused Gaussian turns its voxel's point statistics into a surface-aligned shape:
 tangents of the normal, the principal axes of the points' spread in the tangent plane,
 the three scales and the rotation's quaternion. In numpy that is a few dozen passes over
-(N, 3) and (N, 3, 3) arrays plus Shepperd's method by masks, about 17 ms for the 13k
-Gaussians of an ICL view on the 2-core machine, spent in the mapping thread for every
-view's snapshot of the information model. :func:`surface_shapes` is the same arithmetic
+(N, 3) and (N, 3, 3) arrays plus Shepperd's method by masks, spent in the mapping thread
+for every view's snapshot of the information model. :func:`surface_shapes` is the same arithmetic
 in one pass per Gaussian (the principal angle's cosine and sine by half-angle formulas
 instead of atan2, cos and sin). The numpy path stays the reference and the fallback
 without numba; test/test_mapping_fusion_kernels.py checks that the two give the same
