@@ -127,7 +127,7 @@ fi
 # here so that no node or test pays it mid-run (the cache lives beside the package's modules).
 say "compiling the barrier, mapping, information and perception kernels into numba's cache"
 "$VENV/bin/python" -c 'from semsafe_ros.safety.kernels import compile_kernels; print(f"[setup] barrier kernel ready in {compile_kernels():.0f} s")'
-"$VENV/bin/python" -c 'from semsafe_ros.mapping.fusion_kernels import compile_kernels; print(f"[setup] mapping (Gaussian shape) kernel ready in {compile_kernels():.0f} s")'
+"$VENV/bin/python" -c 'from semsafe_ros.mapping.fusion_kernels import compile_kernels; print(f"[setup] mapping (fusion) kernels ready in {compile_kernels():.0f} s")'
 "$VENV/bin/python" -c 'from semsafe_ros.render.information_kernels import compile_kernels; print(f"[setup] information kernels ready in {compile_kernels():.0f} s")'
 "$VENV/bin/python" -c 'from semsafe_ros.perception.utility import compile_kernels; print(f"[setup] perception kernels ready in {compile_kernels(threads=(1, 2)):.0f} s")'
 echo "$want_stamp" > "$STAMP"

@@ -80,7 +80,7 @@ class GaussianMapperNode(Node):
                                             'fused Gaussian\'s in-plane position std [m] '
                                             '(0: the views\' information alone)', 0.0, 1.0)
         P['information_every'] = declare(self, 'information_every', 10, 'accumulate H_i on '
-                                         'every k-th fused frame (about 3x the cost of a fusion '
+                                         'every k-th fused frame (a view costs about one fusion '
                                          'step on 2 CPU cores, docs/BENCHMARKS.md)', 1, 10000)
         P['fusion_backend'] = declare(self, 'fusion_backend', 'auto', 'per-frame fusion '
                                       'passes: auto (compiled where numba imports), numba, numpy')
