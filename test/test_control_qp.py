@@ -155,8 +155,7 @@ def test_nan_inputs_stop_safely():
                      (x, u_ref, (1.0, np.array([np.inf, 0, 0]), good[2]), None),
                      (x, u_ref, good, (0.1, np.array([0, 0, np.nan, 0]))),
                      (x * np.nan, u_ref, good, None),
-                     # no physical quantity: refused like NaN (the check squares entries)
-                     (x, u_ref, (1.0, good[1], np.full((3, 3), 1e200)), None),
+                     (x, u_ref, (1.0, good[1], np.diag([np.inf, -np.inf, 0.0])), None),
                      (x, u_ref, good, (0.1, np.array([-np.inf, 0, 0, 0])))]:
             r = ctl.step(*args)
             assert r.status == NAN_INPUT and r.stop and not r.ok and np.all(np.isfinite(r.u))

@@ -117,20 +117,18 @@ class QpResult:
 
 
 def _finite(*arrays) -> bool:
-    # Called several times a step on a handful of numbers, so the test is one BLAS dot per
-    # array (a ufunc reduction costs ~7 us of dispatch each): a . a is finite iff every
-    # entry is finite and below ~1e154 in magnitude; larger entries are no physical state,
-    # gradient or input either, and fail the check (a safe stop) like NaN and inf.
+    # Called several times a step on a handful of numbers, so no ufunc reduction (~7 us of
+    # dispatch each): plain floats through math, arrays by the Python sum of their entries,
+    # which is NaN or inf iff an entry is (or, near 1e308, the sum overflows: no physical
+    # state, gradient or input either), without numpy's warnings.
     for a in arrays:
         if a is None:
             continue
         if isinstance(a, float):
             if not math.isfinite(a):
                 return False
-        else:
-            v = np.asarray(a, dtype=float).ravel()
-            if not math.isfinite(v.dot(v)):
-                return False
+        elif not math.isfinite(sum(np.asarray(a, dtype=float).ravel().tolist())):
+            return False
     return True
 
 
