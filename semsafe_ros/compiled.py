@@ -1,7 +1,8 @@
 """Optional compiled (numba) kernel modules.
 
 The kernels live in their own modules (``safety/kernels.py``,
-``render/information_kernels.py``), which import numba at the top; the code that uses
+``render/information_kernels.py``, ``mapping/fusion_kernels.py``), which import numba at
+the top; the code that uses
 them imports them through :func:`optional_kernels` and keeps a numpy or torch path for
 machines without numba.
 """

@@ -367,7 +367,7 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
     bg = _bg(background, dt, dev)
     ctx = torch.enable_grad() if differentiable else torch.no_grad()
     sensed = noise.use_color or noise.use_depth
-    kernel = (_moments_kernel(backend == 'numba')
+    kernel = (_info_kernels(backend == 'numba')
               if sensed and not differentiable and dev.type == 'cpu' and backend != 'torch'
               else None)
     H = None if kernel is None else _information_compiled(
@@ -410,7 +410,8 @@ def position_information(gmap_or_tensors, camera: PinholeCamera, cam_to_world,
 INFO_BACKENDS = ('auto', 'numba', 'torch')
 
 
-def _moments_kernel(required: bool):
+def _info_kernels(required: bool):
+    """information_kernels (projection, moment sums, blocks), or None without numba."""
     return optional_kernels('semsafe_ros.render.information_kernels',
                             'information backend numba', required)
 

@@ -181,7 +181,7 @@ def project(means, quats, log_scales, opacity, R, t, fx, fy, cx, cy, W, H, near,
     lim_x = 1.3 * max(cx + 0.5, W - 0.5 - cx) / fx
     lim_y = 1.3 * max(cy + 0.5, H - 0.5 - cy) / fy
     cand = np.empty(N, np.int64)
-    cz = np.empty(N)
+    cpc = np.empty((N, 3))   # camera-frame means of the candidates
     m = 0
     for i in range(N):   # the conservative cull of splat.project
         d0, d1, d2 = means[i, 0] - t[0], means[i, 1] - t[1], means[i, 2] - t[2]
@@ -198,9 +198,9 @@ def project(means, quats, log_scales, opacity, R, t, fx, fy, cx, cy, W, H, near,
         if (u + ru >= -0.5 and u - ru <= W - 0.5 and v + rv >= -0.5 and v - rv <= H - 0.5
                 and abs(x / z) <= lim_x and abs(y / z) <= lim_y):
             cand[m] = i
-            cz[m] = z
+            cpc[m, 0], cpc[m, 1], cpc[m, 2] = x, y, z
             m += 1
-    order = np.argsort(cz[:m], kind='mergesort')
+    order = np.argsort(cpc[:m, 2], kind='mergesort')
     ids = np.empty(m, np.int64)
     pc = np.empty((m, 3))
     mean2d = np.empty((m, 2))
@@ -211,10 +211,7 @@ def project(means, quats, log_scales, opacity, R, t, fx, fy, cx, cy, W, H, near,
     K = 0
     for r in range(m):
         i = cand[order[r]]
-        d0, d1, d2 = means[i, 0] - t[0], means[i, 1] - t[1], means[i, 2] - t[2]
-        x = d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0]
-        y = d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1]
-        z = d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2]
+        x, y, z = cpc[order[r], 0], cpc[order[r], 1], cpc[order[r], 2]
         qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
         qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
         qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
