@@ -227,6 +227,30 @@ def test_quick_experiment_runs_all_methods(tmp_path):
         assert (out / fig).stat().st_size > 1000
 
 
+def test_the_car_runs_the_same_loop_through_its_drive_encoding():
+    """dynamics='ackermann': the kinematic bicycle, its inputs sent as AckermannDrive through
+    the simulator's servo, ours' perception row in its QP (the steering carries the yaw)."""
+    from semsafe_ros.control.dynamics import Ackermann
+    s = ap.Settings(dynamics='ackermann', dt=0.05, steps=40, camera_every=6,
+                    perception_every=6, actuator_delay=0.05, kinds=('room',))
+    offered = []
+    with ap.recorded_steps(lambda x, u_ref, bv, row, r, sent: offered.append(
+            (np.asarray(x).copy(), row is not None, sent is not None))):
+        tr = ap.run_trial(s, 'room', 1, 'ours', keep_barrier=True)
+    assert len(tr.h_s) == 40 and not tr.collided
+    assert all(len(x) == 4 for x, _, _ in offered)             # (x, y, theta, v)
+    assert max(x[3] for x, _, _ in offered) > 0.1               # it drove off
+    assert np.all(np.abs(tr.u[:, 1]) <= Ackermann().tan_max + 1e-9)
+    assert any(sent for _, _, sent in offered)                  # a perception row reached the QP
+    assert tr.summary['perception_rows'] > 0 and math.isnan(tr.summary['slowed_fraction'])
+    hs = tr.barrier.evaluate_batch(tr.pose[-1:, :3] * [1, 1, 0] + [0, 0, s.height])
+    assert np.isfinite(hs['bound_low']).all()
+    with pytest.raises(ValueError, match='dynamics'):
+        ap.Settings(dynamics='hovercraft')
+    with pytest.raises(ValueError):
+        ap.Settings(actuator_delay=-0.1)
+
+
 def test_a_failing_perception_evaluation_is_no_row_not_a_crash(monkeypatch):
     from semsafe_ros.perception import utility
 

@@ -44,12 +44,35 @@ def test_semantic_experiment_quick(tmp_path):
 
 @pytest.mark.slow
 def test_ackermann_experiment_quick(tmp_path):
+    """The car on the online map with ours' perception row and without, and on the known map."""
     from semsafe_ros.experiments import ackermann
     out = tmp_path / 'ackermann'
     ackermann.main(out_dir=str(out), quick=True, steps=200, contour_resolution=0.4,
                    progress=lambda m: None)
     res = json.loads((out / 'results.json').read_text())['results']
-    assert len(res) == 1 and res[0]['steps'] > 0 and np.isfinite(res[0]['min_h_s'])
-    assert not res[0]['collided']
+    by = {r['run']: r for r in res}
+    assert set(by) == {'ours', 'safety-only', ackermann.KNOWN}
+    for r in res:
+        assert r['steps'] > 0 and np.isfinite(r['min_h_s']) and not r['collided']
+        assert r['path_length'] > 1.0
+        assert r['qp_failures'] <= 0.05 * r['steps']
+    assert by['ours']['perception_rows'] > 0 and np.isfinite(by['ours']['mean_h_p'])
+    assert by['safety-only']['perception_rows'] == 0
+    table = (out / 'table.md').read_text()
+    assert '| scene | run |' in table and 'mean h_p' in table
     for f in ('ackermann_trajectories.png', 'ackermann_signals.png'):
         assert (out / f).stat().st_size > 0
+
+
+def test_ackermann_settings_are_checked():
+    from semsafe_ros.experiments import ackermann
+    with pytest.raises(ValueError, match='online methods'):
+        ackermann.Settings(online=('magic',))
+    with pytest.raises(ValueError, match='nothing to run'):
+        ackermann.Settings(online=(), known_map=False)
+    with pytest.raises(ValueError):
+        ackermann.Settings(sensing_period=0.01)       # shorter than a step
+    with pytest.raises(ValueError):
+        ackermann.main(quick=True, dt=float('nan'), out_dir='/nonexistent-never-written')
+    s = ackermann.Settings(dt=0.05, sensing_period=0.3).online_settings()
+    assert s.dynamics == 'ackermann' and s.camera_every == s.perception_every == 6

@@ -107,7 +107,7 @@ def test_double_integrator_against_the_real_splat(plant_map):
     scene._splat = plant_map
     w = World(scene, DoubleIntegrator(a_max=2.0), np.array([-1.0, 0, 0, 0, 0, 0]),
               robot_radius=0.05)
-    assert w.collision_kind == 'splat' and w.camera is None
+    assert w.collision_kind == 'splat' and w.camera_kind == 'splat'   # the splat is all there is
     res = run_episode(w, lambda world: np.array([1.0, 0.0, 0.0]), steps=40)
     assert res.collided        # straight through the plant
 
@@ -128,3 +128,31 @@ def test_drive_commands_from_the_control_core_are_realised():
     for u in ([0.5, 0.1], [-1.5, -0.3], [0.0, 0.2]):
         cmd = ackermann_drive(dyn, w.x, np.array(u), w.cfg.dt)
         np.testing.assert_allclose(w.drive_to_input(cmd), u, atol=1e-9)
+
+
+def test_camera_model_selects_what_the_camera_renders():
+    """'mesh' raycasts the meshes, 'splat' renders the ground-truth splat, 'auto' takes the
+    mesh where there is one and the splat otherwise; both see the wall 4 m ahead."""
+    from semsafe_ros.sim.scenes import Scene, sample_splat
+    from semsafe_ros.sim.sensors import CameraIntrinsics, RaycastCamera, SplatCamera
+    s = _box_scene()
+    s._splat = sample_splat(s.mesh, s.classes, density=300.0, seed=0)
+    intr = CameraIntrinsics(32, 24, 26.0, 26.0, 15.5, 11.5)
+    depth = {}
+    for model, cls in (('auto', RaycastCamera), ('mesh', RaycastCamera), ('splat', SplatCamera)):
+        w = World(s, Unicycle(z=0.3), np.zeros(3), WorldConfig(camera=intr, camera_model=model))
+        assert isinstance(w.camera, cls) and w.camera_kind == ('mesh' if model == 'auto' else model)
+        fr = w.observe()
+        depth[model] = float(np.median(fr.depth_exact[fr.class_id == s.class_index('wall')]))
+    # the camera sits 0.1 m ahead of the base: the wall's face is 3.9 m from it
+    assert depth['mesh'] == pytest.approx(3.9, abs=0.01)
+    assert depth['splat'] == pytest.approx(3.9, abs=0.05)
+    splat_only = Scene('splat-only', 0, [], s.classes, np.zeros(4), np.array([8.0, 0, 0]),
+                       s.bounds)
+    splat_only._splat = s.splat
+    w = World(splat_only, Unicycle(z=0.3), np.zeros(3), WorldConfig(camera=intr))
+    assert w.camera_kind == 'splat'
+    with pytest.raises(ValueError, match='no mesh'):
+        World(splat_only, Unicycle(z=0.3), np.zeros(3), WorldConfig(camera_model='mesh'))
+    with pytest.raises(ValueError, match='camera_model'):
+        WorldConfig(camera_model='lidar')

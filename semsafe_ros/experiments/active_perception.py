@@ -87,6 +87,7 @@ METHODS = ('ours', 'caap', 'safety-only')     # the compared methods
 KNOWN_MAP = 'known-map'                       # the reference: the map known from the start
 ALL_METHODS = METHODS + (KNOWN_MAP,)
 PERCEIVING = ('ours', 'caap')
+GROUND_DYNAMICS = ('unicycle', 'ackermann')
 OBSTACLE_Z = (0.05, 2.0)     # [m] height band of the barrier's and the grid's obstacles
 
 
@@ -95,9 +96,15 @@ class Settings:
     kinds: Sequence[str] = ('room', 'corridor', 'office', 'hall')
     seeds: int = 5                   # scenes per kind: seed .. seed + seeds - 1
     methods: Sequence[str] = ALL_METHODS
+    # The robot: 'unicycle' (the paper's Fig. 2) or 'ackermann' (the control core's kinematic
+    # bicycle with the HOCBF safety row, its inputs sent through the AckermannDrive encoding
+    # of the controller node and the simulator's steering servo; the `ackermann` experiment).
+    dynamics: str = 'unicycle'
+    actuator_delay: float = 0.0      # [s] command-to-actuation delay of the simulated robot
     steps: int = 1200                # time limit steps * dt
     dt: float = 0.1
     v_des: float = 0.5               # pure-pursuit cruise speed = the unicycle's v_max
+                                     # (the car keeps its own v_max, 1 m/s)
     lookahead: float = 0.6
     robot_radius: float = 0.2
     height: float = 0.25             # robot centre height (barrier evaluated there)
@@ -157,6 +164,11 @@ class Settings:
     # (docs/simulator.md, "The hall").
     tangent_position_std: float = 0.015
     max_range: float = 4.0
+    # What the simulated camera renders (sim WorldConfig.camera_model): 'mesh', the raycast
+    # scene meshes (exact depth), or 'splat', the ground-truth splat through the project's
+    # renderer (expected depth; ~0.3-0.4 s a 160x120 frame on 2 cores against ~15 ms,
+    # docs/simulator.md).
+    camera_model: str = 'mesh'
     hfov_deg: float = 0.0            # horizontal FOV [deg]; 0: fx = 131.25 px at 160 px (62.7 deg)
     # [deg] camera pitch, down positive (sim CameraMount.pitch; the perception utility's mount
     # is the simulator's, CAAP's field is planar and ignores it). 0: level, its 24.6 deg
@@ -278,7 +290,11 @@ class Settings:
         if bad or not self.kinds:
             raise ValueError(f'{NAME}: unknown scene kinds {bad or "(none)"}; choose from '
                              f'{", ".join(KINDS)}')
+        if self.dynamics not in GROUND_DYNAMICS:
+            raise ValueError(f'{NAME}: unknown dynamics {self.dynamics!r}; choose from '
+                             f'{", ".join(GROUND_DYNAMICS)}')
         if not (self.steps > 0 and self.dt > 0 and self.seeds > 0 and self.camera_every >= 1
+                and self.actuator_delay >= 0 and self.camera_model in ('mesh', 'splat')
                 and self.perception_every >= 1 and 0 < self.prior_fraction <= 1
                 and self.prior_std > 0 and 0 <= self.unknown_fraction <= 1 and self.horizon > 0
                 and self.info_noise_scale > 0 and 0 <= self.hfov_deg < 180
@@ -423,6 +439,8 @@ class Trial:
     # method): whether that period's evaluation gave a row (empty for safety-only)
     period_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     empty_rows: int = 0           # periods whose row skip_empty_rows dropped (no information)
+    # the barrier on the last map (run_trial(keep_barrier=True)): for figures of h_s = 0
+    barrier: object = None
 
 
 def ours_row(value, s: Settings):
@@ -491,20 +509,23 @@ def _path_ahead(path: Optional[np.ndarray], xy, horizon: float, z: float) -> Opt
 
 
 def sensing(scene, s: Settings, prior, seed: int):
-    """(world, camera, mount, fusion, maps) of a trial: the simulated unicycle with its
-    RGB-D camera and depth noise, the mapper with the prior loaded, and the maps derived
-    from it (not yet updated from the mapper's map)."""
+    """(world, camera, mount, fusion, maps) of a trial: the simulated robot (``s.dynamics``)
+    with its RGB-D camera and depth noise, the mapper with the prior loaded, and the maps
+    derived from it (not yet updated from the mapper's map)."""
     from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
     from semsafe_ros.render.camera import PinholeCamera
     from semsafe_ros.sim.sensors import CameraMount, DepthNoise
-    from semsafe_ros.sim.world import WorldConfig, build_world
+    from semsafe_ros.sim.world import ActuatorParams, WorldConfig, build_world
     intr = camera_intrinsics(s)
     mount = CameraMount(pitch=math.radians(s.camera_pitch_deg))
     cfg = WorldConfig(dt=s.dt, camera=intr, mount=mount, seed=seed,
+                      actuator=ActuatorParams(delay=s.actuator_delay),
+                      camera_model=s.camera_model,
                       noise=DepthNoise(sigma_0=0.002, sigma_2=0.0019, dropout=0.01,
                                        max_range=s.max_range))
-    world = build_world(scene, 'unicycle', height=s.height, robot_radius=s.robot_radius,
-                        config=cfg, v_max=s.v_des)
+    dyn_kw = {'v_max': s.v_des} if s.dynamics == 'unicycle' else {}
+    world = build_world(scene, s.dynamics, height=s.height, robot_radius=s.robot_radius,
+                        config=cfg, **dyn_kw)
     cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
     fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
                                          max_depth=s.max_range, torch_threads=1,
@@ -514,9 +535,12 @@ def sensing(scene, s: Settings, prior, seed: int):
     return world, cam, mount, fusion, _Maps(s, (scene.bounds[0], scene.bounds[1]))
 
 
-def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> Trial:
-    """One closed-loop run of ``method`` in scene (kind, seed)."""
+def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
+              keep_barrier: bool = False) -> Trial:
+    """One closed-loop run of ``method`` in scene (kind, seed); with ``keep_barrier`` the
+    trial keeps the safety barrier of its last map (``Trial.barrier``)."""
     import torch
+    from semsafe_ros.control.actuation import ackermann_drive
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
     from semsafe_ros.control.closed_loop import GoalNominal
     from semsafe_ros.control.nominal import PurePursuit
@@ -627,7 +651,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                                 keep_turn=method == 'ours' and s.ours_keep_turn)
         yielded += int(row is not None and may_perceive and sent is None)
         failures += int(not r.ok)
-        rec = world.step(r.u)
+        rec = (world.step_drive(ackermann_drive(dyn, x, r.u, s.dt, stop=r.stop))
+               if s.dynamics == 'ackermann' else world.step(r.u))
         near = np.linalg.norm(maps.gmap.means[:, :2] - pose[:2], axis=1) < 1.5
         SG.append(float(sigma[near].mean()) if near.any() else math.nan)
         HS.append(bv.bound_low)
@@ -649,8 +674,11 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None) -> 
                np.array(SG), math.isfinite(goal_t), goal_t, world.collided, failures,
                nominal.planner.replans, np.array(PMS), np.array(MMS),
                time.perf_counter() - t_wall, len(maps.gmap), dropped,
-               period_rows=np.array(periods, bool), empty_rows=counts['empty'])
+               period_rows=np.array(periods, bool), empty_rows=counts['empty'],
+               barrier=maps.barrier if keep_barrier else None)
     tr.summary = summarise_trial(tr)
+    if s.dynamics != 'unicycle':   # u[0] is an acceleration there, not a speed
+        tr.summary['slowed_fraction'] = math.nan
     tr.summary['perception_errors'] = perception_errors
     # steps whose row was held back because the safety row binds (ours_yield_to_safety)
     tr.summary['yielded_fraction'] = yielded / max(len(tr.h_s), 1)

@@ -25,6 +25,12 @@ the others differ.
 # Settings that do not change what a run computes.
 NOT_COMPARED = ('workers', 'cli')
 
+# Settings added to an experiment with a default that does what the runs before them did: a
+# run that predates one is read as having had this value.
+AS_BEFORE = {
+    'active-perception': {'dynamics': 'unicycle', 'actuator_delay': 0.0, 'camera_model': 'mesh'},
+}
+
 SECTION = 'section.md'   # docs/results/<run>/section.md: one run's part of RESULTS.md
 
 
@@ -80,6 +86,7 @@ def compare_to_defaults(experiment: Optional[str], settings: Dict[str, str]):
     say). None where that cannot be told (an unknown experiment, no Settings line)."""
     if experiment not in EXPERIMENTS or not settings:
         return None
+    settings = {**{k: _printed(v) for k, v in AS_BEFORE.get(experiment, {}).items()}, **settings}
     defaults = {f.name: _printed(f.default) for f in dataclasses.fields(load(experiment).Settings)
                 if f.default is not dataclasses.MISSING and f.name not in NOT_COMPARED}
     changed = [f'{k}={settings[k]} (now {v})' for k, v in defaults.items()

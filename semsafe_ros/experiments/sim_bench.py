@@ -1,7 +1,8 @@
 """Simulator component timings: `python -m semsafe_ros.experiments.sim_bench [--json]`.
 
-Raycast RGB-D/class render (320x240 and 160x120), mesh and splat ground-truth
-checks, and one world step, each as median and p95 over repeated calls, with
+Raycast RGB-D/class render (320x240 and 160x120), the same views rendered from
+the scene's ground-truth splat (``SplatCamera``, ``WorldConfig.camera_model='splat'``;
+fewer repetitions, it is slower), mesh and splat ground-truth checks, and one world step, each as median and p95 over repeated calls, with
 the machine's core count. Numbers go in docs/BENCHMARKS.md.
 """
 from __future__ import annotations
@@ -28,7 +29,8 @@ def bench(reps: int = 30) -> dict:
     from semsafe_ros.map import read_ply
     from semsafe_ros.sim.collision import MeshCollision, RobotBody, SplatCollision
     from semsafe_ros.sim.scenes import make_scene
-    from semsafe_ros.sim.sensors import CameraIntrinsics, DepthNoise, RaycastCamera, pose_matrix
+    from semsafe_ros.sim.sensors import (CameraIntrinsics, DepthNoise, RaycastCamera,
+                                         SplatCamera, pose_matrix)
     from semsafe_ros.sim.world import World, WorldConfig
     from .common import machine
     out = {'machine': machine()}
@@ -39,6 +41,11 @@ def bench(reps: int = 30) -> dict:
         cam = RaycastCamera(scene.mesh, CameraIntrinsics(w, h, f, f, (w - 1) / 2, (h - 1) / 2), noise)
         cam.render_from_base(T)
         out[f'render_{w}x{h}'] = _timed(lambda: cam.render_from_base(T), reps)
+        intr = CameraIntrinsics(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
+        spl = SplatCamera(scene.splat, intr, noise)
+        spl.render_from_base(T)
+        out[f'splat_render_{w}x{h}'] = _timed(lambda: spl.render_from_base(T), max(3, reps // 10))
+    out['splat_gaussians'] = len(scene.splat)
     mc = MeshCollision(scene)
     body = RobotBody.ball(0.2, 0.25)
     out['mesh_check'] = _timed(lambda: mc.check(body, T), reps * 5)

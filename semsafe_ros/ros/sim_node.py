@@ -80,6 +80,11 @@ class SimRobotNode(Node):
         P['depth_dropout'] = declare(self, 'depth_dropout', 0.0, 'dropped pixel fraction',
                                      0.0, 1.0)
         P['max_range'] = declare(self, 'max_range', 10.0, 'depth range [m]', 0.1, 100.0)
+        P['camera_model'] = declare(self, 'camera_model', 'auto',
+                                    'what the camera renders: mesh (raycast, exact depth) | '
+                                    'splat (the ground-truth splat, project renderer; about '
+                                    '20-40x slower per frame) | auto (mesh when the scene '
+                                    'has one)')
         P['seed'] = declare(self, 'seed', 0, 'sensor noise seed', 0, 2**31 - 1)
         P['lockstep'] = declare(self, 'lockstep', False, 'wait for a command per step')
         P['lockstep_republish'] = declare(self, 'lockstep_republish', 0.2, 're-publish the '
@@ -104,7 +109,7 @@ class SimRobotNode(Node):
                           camera=intr, mount=CameraMount(tuple(P['camera_xyz']), P['camera_pitch']),
                           noise=DepthNoise(P['depth_sigma_0'], P['depth_sigma_2'],
                                            P['depth_dropout'], max_range=P['max_range']),
-                          seed=P['seed'])
+                          camera_model=P['camera_model'], seed=P['seed'])
         kw = {'wheelbase': P['wheelbase']} if P['dynamics'] == 'ackermann' else {}
         self.world = build_world(scene, P['dynamics'], height=P['height'],
                                  robot_radius=P['robot_radius'], config=cfg, **kw)

@@ -35,7 +35,8 @@ from semsafe_ros.control.dynamics import Ackermann, DoubleIntegrator, Dynamics, 
 
 from .collision import Contact, MeshCollision, RobotBody, SplatCollision
 from .scenes import Scene
-from .sensors import CameraIntrinsics, CameraMount, DepthNoise, Frame, RaycastCamera, pose_matrix
+from .sensors import (CameraIntrinsics, CameraMount, DepthNoise, Frame, RaycastCamera,
+                      SplatCamera, pose_matrix)
 
 
 @dataclass
@@ -62,6 +63,11 @@ class WorldConfig:
     mount: CameraMount = field(default_factory=CameraMount)
     noise: DepthNoise = field(default_factory=DepthNoise)
     collision: str = 'auto'          # 'mesh' | 'splat' | 'auto' (mesh when the scene has one)
+    # What the camera renders: 'mesh' (RaycastCamera: exact depth, per-triangle class ids),
+    # 'splat' (SplatCamera: the ground-truth splat through the project's renderer, expected
+    # depth, the class of the heaviest Gaussian per pixel) or 'auto' (mesh when the scene
+    # has one, else its splat)
+    camera_model: str = 'auto'
     splat_opacity_min: float = 0.1
     splat_k_sigma: float = 1.0
     collision_horizon: float = 2.0
@@ -74,6 +80,9 @@ class WorldConfig:
             raise ValueError(f'invalid actuator parameters {self.actuator}')
         if self.collision not in ('auto', 'mesh', 'splat'):
             raise ValueError(f'collision must be auto, mesh or splat, got {self.collision!r}')
+        if self.camera_model not in ('auto', 'mesh', 'splat'):
+            raise ValueError(f'camera_model must be auto, mesh or splat, '
+                             f'got {self.camera_model!r}')
 
 
 def default_body(dyn: Dynamics, radius: float) -> RobotBody:
@@ -83,6 +92,25 @@ def default_body(dyn: Dynamics, radius: float) -> RobotBody:
         length = 1.5 * dyn.wheelbase + 2.0 * radius * 0.5
         return RobotBody.footprint(length, 2.0 * radius, 0.0, rear_overhang=0.25 * dyn.wheelbase)
     return RobotBody.ball(radius)
+
+
+def _make_camera(scene: Scene, cfg: WorldConfig):
+    """(kind, camera) for ``cfg.camera_model``; (None, None) for 'auto' in a scene with
+    neither a mesh nor a splat."""
+    kind = cfg.camera_model
+    if kind == 'auto':
+        kind = 'mesh' if scene.mesh is not None else 'splat'
+    if kind == 'mesh':
+        if scene.mesh is None:
+            raise ValueError('camera_model mesh: this scene has no mesh (use splat)')
+        return kind, RaycastCamera(scene.mesh, cfg.camera, cfg.noise, cfg.seed)
+    # a scene without a mesh has only the splat it was loaded with (none to sample)
+    splat = scene.splat if scene.mesh is not None else getattr(scene, '_splat', None)
+    if splat is None or len(splat) == 0:
+        if cfg.camera_model == 'auto':
+            return None, None
+        raise ValueError('camera_model splat: this scene has no Gaussians to render')
+    return kind, SplatCamera(splat, cfg.camera, cfg.noise, cfg.seed)
 
 
 class World:
@@ -102,8 +130,9 @@ class World:
         self.collision = (MeshCollision(scene) if kind == 'mesh'
                           else SplatCollision(scene.splat, self.cfg.splat_opacity_min,
                                               self.cfg.splat_k_sigma))
-        self.camera = (RaycastCamera(scene.mesh, self.cfg.camera, self.cfg.noise, self.cfg.seed)
-                       if with_camera and scene.mesh is not None else None)
+        self.camera_kind, self.camera = None, None
+        if with_camera:
+            self.camera_kind, self.camera = _make_camera(scene, self.cfg)
         self.delay_steps = int(round(self.cfg.actuator.delay / self.cfg.dt))
         self.reset(x0)
 
