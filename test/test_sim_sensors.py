@@ -153,3 +153,31 @@ def test_splat_camera_agrees_with_the_raycast_mesh():
     assert np.median(np.abs(spl.depth[wall] - ray.depth[wall])) < 0.02
     agree = np.mean(spl.class_id[ray.class_id != NO_CLASS] == ray.class_id[ray.class_id != NO_CLASS])
     assert agree > 0.8
+
+
+def test_splat_camera_median_depth_is_the_first_surface():
+    """Median depth (default) returns the surface a ray is mostly stopped by: nearer the mesh
+    than the expected depth, no return where the accumulated opacity stays below min_alpha."""
+    from semsafe_ros.render.splat import render_map
+    from semsafe_ros.sim.scenes import sample_splat
+    from semsafe_ros.sim.sensors import SplatCamera
+    s = _wall_scene()
+    splat = sample_splat(s.mesh, s.classes, density=150.0, seed=0)
+    intr = CameraIntrinsics(40, 30, 33.0, 33.0, 19.5, 14.5)
+    T = pose_matrix(0, 0, 0, 0) @ CameraMount((0.0, 0.0, 1.0)).T_base_camera()
+    ray = RaycastCamera(s.mesh, intr).render(T)
+    err = {}
+    for mode in ('median', 'expected'):
+        cam = SplatCamera(splat, intr, depth_mode=mode)
+        fr = cam.render(T)
+        both = np.isfinite(ray.depth_exact) & np.isfinite(fr.depth_exact)
+        err[mode] = np.abs(fr.depth_exact[both] - ray.depth_exact[both])
+        faint = render_map(splat, cam._cam, T).alpha.numpy() < cam.min_alpha
+        assert np.all(~np.isfinite(fr.depth_exact[faint])) and np.all(fr.depth[faint] == 0)
+        assert np.all(fr.class_id[faint] == NO_CLASS)
+    assert np.mean(err['median'] <= 0.05) > np.mean(err['expected'] <= 0.05)
+    assert np.median(err['median']) < 0.02
+    with pytest.raises(ValueError, match='depth_mode'):
+        SplatCamera(splat, intr, depth_mode='mode')
+    with pytest.raises(ValueError, match='min_alpha'):
+        SplatCamera(splat, intr, min_alpha=1.0)

@@ -213,14 +213,25 @@ class SplatCamera(_SimCamera):
     """RGB, depth and class-id images of a ground-truth splat, with the project's renderer
     (:func:`semsafe_ros.render.splat.render_map`, alpha compositing; torch, CUDA when present).
 
-    Depth is the renderer's expected depth (0 where nothing is rendered); the
-    class image holds the class of the Gaussian with the largest compositing
-    weight at each pixel (NO_CLASS where none). Same :class:`Frame` and noise
-    model as :class:`RaycastCamera`.
+    Depth (``depth_mode``): ``'median'`` (default), the depth of the pair at which a
+    pixel's accumulated opacity reaches ``min_alpha``, i.e. the first surface a ray is
+    mostly stopped by, as a depth sensor returns it; or ``'expected'``, the renderer's
+    ``sum w z / A``. Pixels whose accumulated opacity stays below ``min_alpha`` have no
+    return (invalid depth, NO_CLASS) in both: there the normalised expected depth puts a
+    phantom surface at a splat's fuzzy edge against an empty background (a Gaussian's
+    footprint reaches ~3 sigma past its surface), and through the gaps of a sparsely
+    sampled surface it mixes the background in. The class image holds the class of the
+    Gaussian with the largest compositing weight at each pixel. Same :class:`Frame` and
+    noise model as :class:`RaycastCamera`.
     """
 
     def __init__(self, gmap, intrinsics: CameraIntrinsics = None, noise: DepthNoise = None,
-                 seed: int = 0):
+                 seed: int = 0, depth_mode: str = 'median', min_alpha: float = 0.5):
+        if depth_mode not in ('median', 'expected'):
+            raise ValueError(f"depth_mode must be 'median' or 'expected', got {depth_mode!r}")
+        if not 0.0 < min_alpha < 1.0:
+            raise ValueError(f'min_alpha must be in (0, 1), got {min_alpha}')
+        self.depth_mode, self.min_alpha = depth_mode, float(min_alpha)
         from semsafe_ros.render.camera import PinholeCamera
         if len(gmap) == 0:
             raise ValueError('SplatCamera needs a non-empty Gaussian map')
@@ -239,17 +250,44 @@ class SplatCamera(_SimCamera):
         K = self.intrinsics
         r = render_map(self.gmap, self._cam, T, return_pairs=True)
         rgb = r.color.detach().cpu().numpy()
-        depth = r.depth.detach().double().cpu().numpy()
-        cls = np.full(K.width * K.height, NO_CLASS, np.uint8)
+        n_px = K.width * K.height
+        alpha = r.alpha.detach().double().cpu().numpy().reshape(-1)
+        depth = r.depth.detach().double().cpu().numpy().reshape(-1)
+        cls = np.full(n_px, NO_CLASS, np.uint8)
         p = r.pairs
         if p is not None and len(p.weight):
             g, px, w = (p.gaussian.cpu().numpy(), p.pixel.cpu().numpy(),
                         p.weight.double().cpu().numpy())
-            order = np.argsort(w)              # the last write per pixel is its heaviest pair
-            cls[px[order]] = self._class[g[order]]
-        exact = np.where(depth > 0, depth, np.inf)
+            if len(px) > 1 and np.any(px[1:] < px[:-1]):   # the renderer gives pixel order
+                order = np.lexsort((self._camera_z(g, T), px))
+                g, px, w = g[order], px[order], w[order]
+            heavy, median = self._per_pixel(g, px, w, T)
+            cls[px[heavy]] = self._class[g[heavy]]
+            if self.depth_mode == 'median':
+                depth = np.zeros(n_px)
+                depth[px[median]] = self._camera_z(g[median], T)
+        seen = alpha >= self.min_alpha
+        cls[~seen] = NO_CLASS
+        exact = np.where(seen & (depth > 0), depth, np.inf).reshape(K.height, K.width)
         rng = self._rng(frame_index)
         noisy = self.noise.apply(exact, np.ones_like(exact), rng)
         return Frame(rgb=(np.clip(rgb, 0, 1) * 255).round().astype(np.uint8),
                      depth=noisy.astype(np.float32), class_id=cls.reshape(K.height, K.width),
                      depth_exact=exact.astype(np.float32), T_world_camera=T, intrinsics=K)
+
+    def _camera_z(self, g, T):
+        return (self.gmap.means[g] - T[:3, 3]) @ T[:3, 2]
+
+    def _per_pixel(self, g, px, w, T):
+        """Indices into the pairs (sorted by pixel, then front to back): each pixel's heaviest
+        pair, and its first pair at which the accumulated weight reaches ``min_alpha``
+        (pixels that never reach it have none)."""
+        start = np.r_[0, np.flatnonzero(px[1:] != px[:-1]) + 1]
+        size = np.diff(np.r_[start, len(px)])
+        seg_max = np.repeat(np.maximum.reduceat(w, start), size)
+        top = np.flatnonzero(w == seg_max)
+        heavy = top[np.r_[True, px[top][1:] != px[top][:-1]]]
+        cum = np.cumsum(w)
+        hit = np.flatnonzero(cum - np.repeat(cum[start] - w[start], size) >= self.min_alpha)
+        median = hit[np.r_[True, px[hit][1:] != px[hit][:-1]]] if len(hit) else hit
+        return heavy, median
