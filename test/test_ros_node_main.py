@@ -129,7 +129,8 @@ def test_node_help_lists_its_parameters_and_exits(exe):
 @pytest.mark.parametrize('exe, param, message', [
     ('barrier_node', 'backend', "backend must be one of ('auto', 'numba', 'numpy')"),
     ('gaussian_mapper', 'fusion_backend', "fusion_backend must be one of ('auto', 'numba', 'numpy')"),
-    ('gaussian_mapper', 'info_backend', "info_backend must be 'auto', 'numba' or 'torch'")])
+    ('gaussian_mapper', 'info_backend', "info_backend must be 'auto', 'numba' or 'torch'"),
+    ('sim_robot', 'camera_model', "camera_model must be auto, mesh or splat")])
 def test_nodes_refuse_an_unknown_backend_in_one_line(exe, param, message):
     import pathlib
     out = subprocess.run([str(pathlib.Path(sys.executable).parent / exe),
