@@ -30,11 +30,14 @@ declare -A SETS=(
   [geometry-planner-pitch15-prior-1.0]="--set risk_inflation=false --set camera_pitch_deg=15 --set prior_fraction=1.0"
   [geometry-planner-pitch15-gamma-s-0.5]="--set risk_inflation=false --set camera_pitch_deg=15 --set gamma_s=0.5"
   [geometry-planner-pitch15-prior-0.6-k30]="--set risk_inflation=false --set camera_pitch_deg=15 --set prior_fraction=0.6 --set info_noise_scale=30"
+  [hfov-40]="--set hfov_deg=40"
+  [v-1.0-gamma-s-0.3]="--set v_des=1.0 --set gamma_s=0.3"
 )
 ORDER=(default pitch15 gamma-s-0.3 v-1.0 k30 prior-std-0.5 pitch15-k30-gamma-s-0.5
        geometry-planner mask-on-plain-path geometry-planner-pitch15 geometry-planner-pitch15-k30
        geometry-planner-pitch15-prior-0.6 geometry-planner-pitch15-prior-1.0
-       geometry-planner-pitch15-gamma-s-0.5 geometry-planner-pitch15-prior-0.6-k30)
+       geometry-planner-pitch15-gamma-s-0.5 geometry-planner-pitch15-prior-0.6-k30
+       hfov-40 v-1.0-gamma-s-0.3)
 [ $# -gt 0 ] && ORDER=("$@")
 PY=.venv/bin/python
 mkdir -p "$OUT"

@@ -4,6 +4,8 @@ A unicycle crosses a procedural scene it knows only in part, mapping it online
 from the simulator's rendered RGB-D frames, with three methods that share
 everything but the perception row: start and goal, limits and dynamics, the
 composite safety barrier, the CBF-QP (piqp), the mapper and the A* replanner.
+``dynamics='ackermann'`` runs the same loop with the car (the `ackermann`
+experiment does, for the paper's Fig. 4-5).
 
 What the robot knows (:func:`partial_prior`): a sparse prior of the scene,
 ``prior_fraction`` of the ground-truth splat's Gaussians (floor removed) with
