@@ -168,7 +168,7 @@ class Settings:
     max_range: float = 4.0
     # What the simulated camera renders (sim WorldConfig.camera_model): 'mesh', the raycast
     # scene meshes (exact depth), or 'splat', the ground-truth splat through the project's
-    # renderer (expected depth; ~0.3-0.4 s a 160x120 frame on 2 cores against ~15 ms,
+    # renderer (median depth; ~0.2 s a 160x120 frame on 2 cores against ~10 ms,
     # docs/simulator.md).
     camera_model: str = 'mesh'
     hfov_deg: float = 0.0            # horizontal FOV [deg]; 0: fx = 131.25 px at 160 px (62.7 deg)

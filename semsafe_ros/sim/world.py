@@ -64,7 +64,7 @@ class WorldConfig:
     noise: DepthNoise = field(default_factory=DepthNoise)
     collision: str = 'auto'          # 'mesh' | 'splat' | 'auto' (mesh when the scene has one)
     # What the camera renders: 'mesh' (RaycastCamera: exact depth, per-triangle class ids),
-    # 'splat' (SplatCamera: the ground-truth splat through the project's renderer, expected
+    # 'splat' (SplatCamera: the ground-truth splat through the project's renderer, median
     # depth, the class of the heaviest Gaussian per pixel) or 'auto' (mesh when the scene
     # has one, else its splat)
     camera_model: str = 'auto'
