@@ -5,7 +5,7 @@
 
 Runs one active-perception trial with the car (defaults: room 0 safety-only, the settings
 of run `active-perception-ackermann`) and prints, at the step of least ground-truth
-clearance, h_s at the rear axle (what the safety row keeps >= 0) and the clearance of each
+clearance, h_s at the critical body point (what the safety row keeps >= 0; the rear axle before the body rows) and the clearance of each
 ball of the car's footprint against the scene meshes.
 """
 import sys
@@ -33,7 +33,7 @@ def main(argv=None):
     k = int(np.argmin(tr.clearance))
     bad = np.flatnonzero(tr.clearance < 0)
     print(f'{kind} {seed} {method}: reached={tr.reached} min clearance {tr.clearance[k]:+.3f} m '
-          f'at t = {tr.t[k + 1]:.2f} s, h_s at the rear axle there {tr.h_s[k]:.3f}; '
+          f'at t = {tr.t[k + 1]:.2f} s, h_s there {tr.h_s[k]:.3f}; '
           f'{len(bad)} steps in contact' + (f' (t = {tr.t[bad[0] + 1]:.2f}-{tr.t[bad[-1] + 1]:.2f} s)'
                                            if len(bad) else ''))
     scene = make_scene(kind, int(seed))

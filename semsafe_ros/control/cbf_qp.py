@@ -30,7 +30,7 @@ from typing import Optional
 import numpy as np
 import piqp
 
-from .dynamics import DoubleIntegrator, Dynamics
+from .dynamics import Ackermann, DoubleIntegrator, Dynamics
 from .rows import (RowGains, braking_barrier, braking_psi1, braking_row, perception_row,
                    safety_row)
 
@@ -207,10 +207,15 @@ class CbfQpController:
         return math.isfinite(hb) and hb >= 0.0
 
     # --- one control step -------------------------------------------------------------------
-    def step(self, x, u_ref, safety, perception=None, certify=None) -> QpResult:
+    def step(self, x, u_ref, safety, perception=None, certify=None,
+             safety_offset: float = 0.0) -> QpResult:
         """Filter u_ref at state x.
 
         safety: (h_s, grad (3,), hess (3,3)) w.r.t. the position, or a BarrierValue.
+        safety_offset (Ackermann): the barrier is that of the body point this far ahead of
+        the rear axle (:func:`semsafe_ros.control.body.critical_point`); the row is built
+        there with the nominal's curvature held in its second-order terms
+        (:func:`~semsafe_ros.control.rows.safety_row`). 0: the axle.
         perception: None or (h_p, grad w.r.t. (x, y, z, yaw)).
         certify: None, or a callable position (3,) -> certified lower bound of h there (a
         float or a BarrierValue, whose ``bound_low`` is used). Given, the sampled-data check
@@ -245,6 +250,13 @@ class CbfQpController:
             a_s, b_s = np.zeros(m), -1.0
         elif self.braking:
             a_s, b_s = braking_row(self.dyn, x, h, grad, hess, self.params.gains, self.params.dt)
+        elif safety_offset:
+            if not isinstance(self.dyn, Ackermann) or not math.isfinite(safety_offset):
+                raise ValueError(f'safety_offset is a finite body-point offset of the Ackermann '
+                                 f'model, got {safety_offset!r} for {self.dyn.name}')
+            kappa = min(max(float(u_ref[1]), -self.dyn.tan_max), self.dyn.tan_max)
+            a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains,
+                                  offset=safety_offset, curvature=kappa)
         else:
             a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
         lo, hi = self.dyn.input_bounds(x)

@@ -62,8 +62,19 @@ class RowGains:
             raise ValueError(f'RowGains.braking_decel is a fraction of a_max (<= 1), got {self.braking_decel}')
 
 
-def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
-    """(a, b) with the safety condition a . u >= b at state x."""
+def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains, offset: float = 0.0,
+               curvature: float = 0.0):
+    """(a, b) with the safety condition a . u >= b at state x.
+
+    Ackermann: (h, grad, hess) are the barrier at the body point ``offset`` m ahead of the
+    rear axle, c = p + offset e(theta) (0: the axle). Its velocity v (e + s e_perp),
+    s = offset u_2 / L, carries the steering at first order, so the exponential HOCBF
+    h_ddot + (k1 + k2) h_dot + k1 k2 h >= 0 is affine in u only with the steering of the
+    second-order terms held: they take s_h = offset ``curvature`` / L (the curvature input
+    tan(steer) expected this step), the first-order term (k1 + k2) h_dot keeps u_2 exact.
+    With the steering held over the step (u_2 = curvature, constant) the row is exact
+    (test/test_control_body.py); at offset 0 it is the axle's row, whatever ``curvature``.
+    """
     grad = np.asarray(grad, dtype=float)
     if isinstance(dyn, DoubleIntegrator):
         v = np.asarray(x[3:6], dtype=float)
@@ -78,11 +89,18 @@ def safety_row(dyn: Dynamics, x, h: float, grad, hess, gains: RowGains):
         return np.array([ge, 0.0]), -gains.gamma_s * h
     if isinstance(dyn, Ackermann):
         v = float(x[3])
+        L = dyn.wheelbase
         hess = np.asarray(hess, dtype=float)
         gp = -grad[0] * s + grad[1] * c
-        eHe = hess[0, 0] * c * c + 2.0 * hess[0, 1] * c * s + hess[1, 1] * s * s
-        a = np.array([ge, gp * v * v / dyn.wheelbase])
-        b = -(v * v * eHe + (gains.k1 + gains.k2) * v * ge + gains.k1 * gains.k2 * h) \
+        d = float(offset)
+        sh = d * float(curvature) / L
+        w0, w1 = c - sh * s, s + sh * c               # w = e + s_h e_perp
+        wHw = hess[0, 0] * w0 * w0 + 2.0 * hess[0, 1] * w0 * w1 + hess[1, 1] * w1 * w1
+        k12 = gains.k1 + gains.k2
+        # h_ddot = a (ge + s_h gp) + v^2 w'Hw + (v^2 / L) u_2 (gp - s_h ge), and
+        # h_dot = v ge + (v d / L) gp u_2
+        a = np.array([ge + sh * gp, (v * v / L) * (gp - sh * ge) + k12 * v * d * gp / L])
+        b = -(v * v * wHw + k12 * v * ge + gains.k1 * gains.k2 * h) \
             + gains.curvature_budget * v * v
         return a, b
     raise TypeError(f'no safety row for dynamics {type(dyn).__name__}')

@@ -91,6 +91,8 @@ class Settings:
 
 
 def run(s: Settings, out_dir, progress=print) -> dict:
+    from semsafe_ros.control.body import CarFootprint
+    from semsafe_ros.control.dynamics import Ackermann
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     from semsafe_ros.sim.scenes import make_scene
     from .active_perception import run_trial
@@ -127,8 +129,9 @@ def run(s: Settings, out_dir, progress=print) -> dict:
         # or on the known map
         shown = next((m for m in ('ours',) + tuple(s.online) if m in per), KNOWN)
         barrier = (per[shown][0].barrier if shown != KNOWN else SafetyBarrier(
-            controller_map(scene), BarrierParams(epsilon=s.epsilon, robot_radius=s.robot_radius,
-                                                 margin=s.margin)))
+            controller_map(scene), BarrierParams(
+                epsilon=s.epsilon, margin=s.margin,   # a ball of the car's body (control.body)
+                robot_radius=CarFootprint.of(Ackermann().wheelbase, s.robot_radius).ball_radius)))
         lo, hi = scene.bounds
         xs = np.arange(lo[0], hi[0] + 1e-9, s.contour_resolution)
         ys = np.arange(lo[1], hi[1] + 1e-9, s.contour_resolution)

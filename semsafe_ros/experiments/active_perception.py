@@ -459,15 +459,17 @@ def ours_row(value, s: Settings):
 class _Maps:
     """The current map and everything derived from it (rebuilt after each fused frame)."""
 
-    def __init__(self, s: Settings, bounds):
+    def __init__(self, s: Settings, bounds, barrier_radius: Optional[float] = None):
         from semsafe_ros.control.planner import GridParams, OccupancyGrid
         from semsafe_ros.control.risk_grid import RiskGrid
         from semsafe_ros.map import GaussianMap, PositionUncertainty
         from semsafe_ros.safety.barrier import BarrierParams
         self.s = s
         self.unc = PositionUncertainty(reg=s.reg)
-        self.bp = BarrierParams(epsilon=s.epsilon, robot_radius=s.robot_radius,
-                                margin=s.margin, uncertainty=self.unc)
+        # the car's barrier is that of its body's balls (control.body), the others' of a ball
+        self.bp = BarrierParams(epsilon=s.epsilon, margin=s.margin, uncertainty=self.unc,
+                                robot_radius=s.robot_radius if barrier_radius is None
+                                else barrier_radius)
         gp = GridParams(resolution=0.1, z_min=OBSTACLE_Z[0], z_max=OBSTACLE_Z[1],
                         opacity_min=0.1, robot_radius=s.robot_radius,
                         inflation_margin=s.inflation_margin, risk_inflation=s.risk_inflation,
@@ -529,12 +531,22 @@ def sensing(scene, s: Settings, prior, seed: int):
     world = build_world(scene, s.dynamics, height=s.height, robot_radius=s.robot_radius,
                         config=cfg, **dyn_kw)
     cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+    body = car_body(world.dyn, s)
     fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
                                          max_depth=s.max_range, torch_threads=1,
                                          tangent_position_std=s.tangent_position_std),
                             noise=information_noise(s.info_noise_scale))
     fusion.load_prior(prior)
-    return world, cam, mount, fusion, _Maps(s, (scene.bounds[0], scene.bounds[1]))
+    return world, cam, mount, fusion, _Maps(s, (scene.bounds[0], scene.bounds[1]),
+                                            None if body is None else body.ball_radius)
+
+
+def car_body(dyn, s: Settings):
+    """The car's footprint (control.body.CarFootprint, the simulator's body too), or None
+    for the unicycle, whose barrier is the ball of ``robot_radius`` at its position."""
+    from semsafe_ros.control.body import CarFootprint
+    from semsafe_ros.control.dynamics import Ackermann
+    return CarFootprint.of(dyn.wheelbase, s.robot_radius) if isinstance(dyn, Ackermann) else None
 
 
 def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
@@ -543,6 +555,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     trial keeps the safety barrier of its last map (``Trial.barrier``)."""
     import torch
     from semsafe_ros.control.actuation import ackermann_drive
+    from semsafe_ros.control.body import critical_point
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
     from semsafe_ros.control.closed_loop import GoalNominal
     from semsafe_ros.control.nominal import PurePursuit
@@ -562,6 +575,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     world, cam, mount, fusion, maps = sensing(scene, s, prior, seed)
     intr, info_noise = camera_intrinsics(s), fusion.noise
     dyn = world.dyn
+    body = car_body(dyn, s)
     maps.update(fusion.map)
     goal = np.asarray(scene.goal, float)
     nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid,
@@ -628,7 +642,10 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
             sigma = normalised_uncertainty(maps.gmap, maps.unc)
             MMS.append(1e3 * (time.perf_counter() - tm))
         u_ref = nominal(x)
-        bv = maps.barrier.evaluate(dyn.position(x))
+        if body is None:
+            bv, offset = maps.barrier.evaluate(dyn.position(x)), 0.0
+        else:   # the car: the lowest of its body's balls, and the row there
+            bv, offset = critical_point(maps.barrier.evaluate, x, body.offsets, dyn.z)
         if method in PERCEIVING and k % s.perception_every == 0:
             tp = time.perf_counter()
             try:
@@ -650,7 +667,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
         held_for_progress += int(row is not None and not may_perceive)
         r, sent = step_with_row(ctrl, x, u_ref, bv, row if may_perceive else None,
                                 method == 'ours' and s.ours_yield_to_safety,
-                                keep_turn=method == 'ours' and s.ours_keep_turn)
+                                keep_turn=method == 'ours' and s.ours_keep_turn,
+                                safety_offset=offset)
         yielded += int(row is not None and may_perceive and sent is None)
         failures += int(not r.ok)
         rec = (world.step_drive(ackermann_drive(dyn, x, r.u, s.dt, stop=r.stop))
@@ -698,7 +716,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     return tr
 
 
-def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool, keep_turn: bool = False):
+def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool, keep_turn: bool = False,
+                  safety_offset: float = 0.0):
     """(QP result, the perception row it was given or None) for one control step.
 
     With ``yield_to_safety`` and a row, the step is first solved without it; when the safety
@@ -706,13 +725,14 @@ def step_with_row(ctrl, x, u_ref, bv, row, yield_to_safety: bool, keep_turn: boo
     is sent and the row is not: information is sought only where the barrier leaves the
     nominal free (:attr:`Settings.ours_yield_to_safety`). With ``keep_turn`` the answer
     without the row is also sent where it turns (|omega| > 0.05 rad/s, unicycle) and the
-    row's answer turns less that way (:attr:`Settings.ours_keep_turn`)."""
+    row's answer turns less that way (:attr:`Settings.ours_keep_turn`). ``safety_offset``:
+    the car's body point ``bv`` was evaluated at (:func:`semsafe_ros.control.body.critical_point`)."""
     r0 = None
     if row is not None and (yield_to_safety or keep_turn):
-        r0 = ctrl.step(x, u_ref, bv, perception=None)
+        r0 = ctrl.step(x, u_ref, bv, perception=None, safety_offset=safety_offset)
         if yield_to_safety and 'safety' in r0.active:
             return r0, None
-    r = ctrl.step(x, u_ref, bv, perception=row)
+    r = ctrl.step(x, u_ref, bv, perception=row, safety_offset=safety_offset)
     if keep_turn and r0 is not None and abs(r0.u[1]) > 0.05 \
             and (r.u[1] - r0.u[1]) * math.copysign(1.0, r0.u[1]) < -1e-6:
         return r0, None
@@ -728,8 +748,8 @@ def recorded_steps(record):
     global step_with_row
     step = step_with_row
 
-    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False):
-        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn)
+    def recording(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn=False, **kw):
+        r, sent = step(ctrl, x, u_ref, bv, row, yield_to_safety, keep_turn, **kw)
         record(x, u_ref, bv, row, r, sent)
         return r, sent
     step_with_row = recording

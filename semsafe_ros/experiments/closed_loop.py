@@ -78,7 +78,9 @@ def controller_map(scene, semantic: bool = True):
 
 def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     from semsafe_ros.control.actuation import ackermann_drive
+    from semsafe_ros.control.body import CarFootprint, critical_point
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
+    from semsafe_ros.control.dynamics import make_dynamics
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, path_length
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
@@ -87,8 +89,12 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
 
     goal = np.asarray(scene.goal if goal is None else goal, dtype=np.float64)
     gmap = controller_map(scene, p.semantic)
-    barrier = SafetyBarrier(gmap, BarrierParams(epsilon=p.epsilon, robot_radius=p.robot_radius,
-                                                opacity_min=p.opacity_min, margin=p.margin))
+    body = None
+    if p.dynamics == 'ackermann':   # the barrier of the car's body balls (control.body)
+        body = CarFootprint.of(make_dynamics('ackermann').wheelbase, p.robot_radius)
+    barrier = SafetyBarrier(gmap, BarrierParams(
+        epsilon=p.epsilon, robot_radius=p.robot_radius if body is None else body.ball_radius,
+        opacity_min=p.opacity_min, margin=p.margin))
     grid = OccupancyGrid.from_map(gmap, GridParams(
         resolution=p.grid_resolution, z_min=0.02, z_max=2.0, opacity_min=p.opacity_min,
         robot_radius=p.robot_radius, inflation_margin=p.inflation_margin),
@@ -111,8 +117,11 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
         x = world.x
         u_ref = pp(dyn, x, path)
         t0 = time.perf_counter()
-        bv = barrier.evaluate(dyn.position(x))
-        r = ctrl.step(x, u_ref, bv)
+        if body is None:
+            bv, offset = barrier.evaluate(dyn.position(x)), 0.0
+        else:
+            bv, offset = critical_point(barrier.evaluate, x, body.offsets, dyn.z)
+        r = ctrl.step(x, u_ref, bv, safety_offset=offset)
         ms.append((time.perf_counter() - t0) * 1e3)
         failures += int(not r.ok)
         if p.dynamics == 'ackermann':

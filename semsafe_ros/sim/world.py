@@ -88,9 +88,11 @@ class WorldConfig:
 def default_body(dyn: Dynamics, radius: float) -> RobotBody:
     """One ball for the point models; the Ackermann footprint as a row of balls whose
     rear edge sits behind the rear axle (the model's reference point)."""
-    if isinstance(dyn, Ackermann):
-        length = 1.5 * dyn.wheelbase + 2.0 * radius * 0.5
-        return RobotBody.footprint(length, 2.0 * radius, 0.0, rear_overhang=0.25 * dyn.wheelbase)
+    if isinstance(dyn, Ackermann):   # the balls the controller's body rows see too
+        from semsafe_ros.control.body import CarFootprint
+        fp = CarFootprint.of(dyn.wheelbase, radius)
+        return RobotBody.footprint(fp.length, fp.width, 0.0, rear_overhang=fp.rear_overhang,
+                                   n=fp.count)
     return RobotBody.ball(radius)
 
 
