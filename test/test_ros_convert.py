@@ -165,6 +165,22 @@ def test_barrier_state_round_trip():
     assert not off.perception_active and off.h_p == 0.0
 
 
+def test_barrier_state_body_offset_round_trip_and_states_recorded_before_it():
+    """body_offset travels; a state with the names before it (a recorded bag) decodes with
+    the base point, and the correction is about the body point it was evaluated at."""
+    s = _state(body_offset=0.44, eval_state=np.array([1.0, 2.0, 0.25, math.pi / 2, 0.3]))
+    back = cv.msg_to_barrier_state(cv.barrier_state_to_msg(s))
+    assert back.body_offset == pytest.approx(0.44)
+    np.testing.assert_allclose(back.eval_position(), [1.0, 2.44, 0.25], atol=1e-12)
+    h, _, _ = back.corrected(back.eval_position())
+    assert h == pytest.approx(s.h_s)
+    old = cv.barrier_state_to_msg(_state())
+    old.name, old.position = list(old.name)[:-1], list(old.position)[:-1]
+    assert old.name == list(cv.BARRIER_STATE_NAMES_BEFORE_BODY)
+    legacy = cv.msg_to_barrier_state(old)
+    assert legacy.body_offset == 0.0 and legacy.h_s == pytest.approx(_state().h_s)
+
+
 @pytest.mark.parametrize('damage,match', [
     (lambda m: m.name.pop(), 'names'),
     (lambda m: m.name.reverse(), 'order'),

@@ -207,6 +207,39 @@ def test_perception_row_on(plant_map):
         g.close()
 
 
+def test_barrier_state_is_for_the_lowest_body_point(plant_map):
+    """body_offsets: the barrier node evaluates each point ahead of the odometry position
+    along its yaw and sends the lowest, with its offset (the car's footprint balls)."""
+    from semsafe_ros.ros.barrier_node import BarrierNode
+    from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
+    _, _, JointState, _ = _msgs()
+    sub = plant_map.subset(np.arange(0, len(plant_map), 40))
+    g = Graph('body')
+    try:
+        g.add(BarrierNode, markers_rate_hz=0.0, body_offsets=[0.0, 0.5])
+        g.listen('barrier_state', JointState)
+        g.publish('map/labelled', cv.map_to_cloud(sub, 0.0, 'map'), qos=MAP_QOS)
+        got = {}
+        t0, k = time.monotonic(), 0
+        while time.monotonic() - t0 < 30 and len(got) < 2:
+            for yaw in (0.0, math.pi):   # facing the plant, and away from it
+                g.publish('odom', odom_msg(-0.7, 0.0, 0.0, yaw, 0.0, 10 + k / 30))
+                k += 1
+            time.sleep(1 / 15)
+            for _, m in g.got['barrier_state']:
+                st = cv.msg_to_barrier_state(m)
+                got[round(float(st.eval_state[3]), 3)] = st
+        assert len(got) == 2, f'barrier states for {sorted(got)} only'
+    finally:
+        g.close()
+    ref = SafetyBarrier(sub, BarrierParams(epsilon=0.1, robot_radius=0.05, margin=0.02))
+    toward, away = got[0.0], got[round(math.pi, 3)]
+    assert toward.body_offset == pytest.approx(0.5) and away.body_offset == 0.0
+    for st in (toward, away):
+        p = st.eval_position()
+        assert st.h_s == pytest.approx(min(ref.evaluate(p).bound_low, 100.0), rel=1e-6, abs=1e-9)
+
+
 def test_mapper_survives_bad_frames(icl_dir):
     """Dropped, reordered, NaN/zero-depth and wrongly encoded frames: skipped with a
     counter or fused by stamp; the map still grows."""

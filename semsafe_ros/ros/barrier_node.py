@@ -61,6 +61,11 @@ class BarrierNode(Node):
                               '(beta rule)', 1e-4, 1.0)
         P['robot_radius'] = declare(self, 'robot_radius', 0.05, 'robot radius r_rob [m]',
                                     0.0, 5.0)
+        P['body_offsets'] = declare(self, 'body_offsets', [0.0], 'points ahead of the '
+                                    'odometry position along its yaw [m] where the barrier is '
+                                    'evaluated, for a body of robot_radius balls centred there '
+                                    '(the car: its footprint balls, control.body.CarFootprint); '
+                                    'the state is for the lowest')
         P['opacity_min'] = declare(self, 'opacity_min', 0.1, 'Gaussians below this opacity '
                                    'are not obstacles', 0.0, 1.0)
         P['tolerance'] = declare(self, 'tolerance', 1e-4, 'certified interval width [m]',
@@ -119,6 +124,11 @@ class BarrierNode(Node):
             opacity_min=P['opacity_min'], tolerance=P['tolerance'], margin=P['margin'],
             backend=P['backend'], uncertainty=PositionUncertainty(prior_var=P['prior_position_var']))
         self.mount_T = extrinsic_matrix(P['camera_extrinsic'])
+        self._body_offsets = [float(d) for d in P['body_offsets']]
+        if not self._body_offsets or not all(math.isfinite(d) and abs(d) <= 10.0
+                                             for d in self._body_offsets):
+            raise ValueError(f'body_offsets must be 1 or more finite offsets within 10 m, '
+                             f'got {P["body_offsets"]}')
         # The compiled single-query barrier: load (or compile) it now, not at the first map,
         # for the same reason as the perception kernels below.
         from ..safety.barrier import warm_up
@@ -314,7 +324,12 @@ class BarrierNode(Node):
                      '(the controller holds the robot)')
             return
         try:
-            v = barrier.evaluate(s.position)
+            v, offset = None, 0.0
+            for d in self._body_offsets:   # the body point with the lowest certified bound
+                p = s.position + d * np.array([math.cos(s.yaw), math.sin(s.yaw), 0.0])
+                vd = barrier.evaluate(p)
+                if v is None or not vd.bound_low >= v.bound_low:
+                    v, offset = vd, d
         except ValueError as e:   # no state sent: the controller's watchdog stops the robot
             self.diag.count('evaluations_failed')
             self.log('error', 'evaluate', f'barrier not evaluated at this odometry: {e}')
@@ -336,7 +351,7 @@ class BarrierNode(Node):
             perception_active=ha, h_p=pa, grad_p=gp,
             eval_state=np.array([s.x, s.y, s.z, s.yaw, s.v]), beta=v.beta,
             evaluated=v.evaluated, total=v.total,
-            eval_ms=1e3 * (time.perf_counter() - t0))
+            eval_ms=1e3 * (time.perf_counter() - t0), body_offset=offset)
         try:
             out = cv.barrier_state_to_msg(state)
         except ValueError as e:

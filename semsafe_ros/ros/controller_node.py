@@ -28,6 +28,7 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import JointState
 
+from ..control.body import body_point
 from . import convert as cv
 from .common import (LATEST_QOS, MAP_QOS, STATE_QOS, Diagnostics, LatencyStats, RateMeter,
                      Throttle, Watchdog, declare)
@@ -224,7 +225,8 @@ class CbfControllerNode(Node):
         s, b = self.odom, self.barrier
         self.dyn.z = s.z
         x = np.array([s.x, s.y, s.yaw, s.v])
-        h, g, H = b.corrected(s.position)
+        # the barrier state is for the body point body_offset ahead (the car's critical ball)
+        h, g, H = b.corrected(body_point(x, b.body_offset, s.z))
         # Before the planner's first path the straight line to the goal may run into what the
         # path goes round (and a car that came to rest facing it cannot turn on the spot).
         waiting = self.goal is not None and self.plan is None and self._p['wait_for_plan']
@@ -247,7 +249,8 @@ class CbfControllerNode(Node):
                 perception = (b.h_p, b.grad_p)
             else:   # no progress with the row: the task goes first for a while
                 self.diag.count('perception_progress_holds')
-        res = self.qp.step(x, u_ref, safety=(h, g, H), perception=perception)
+        res = self.qp.step(x, u_ref, safety=(h, g, H), perception=perception,
+                           safety_offset=b.body_offset)
         if res.stop:
             self.publish_stop(f'controller: {res.status}', res)
             return

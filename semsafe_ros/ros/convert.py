@@ -397,7 +397,10 @@ BARRIER_STATE_NAMES = (
     'eval_x', 'eval_y', 'eval_z', 'eval_yaw', 'eval_v',  # state it was evaluated at
     'beta', 'evaluated', 'total',                       # Gaussians evaluated / in the map
     'eval_ms',                  # evaluation time in the barrier node
+    'body_offset',              # [m] the body point ahead of eval_x/y (along eval_yaw) it is for
 )
+# States recorded before body_offset was added decode with body_offset 0 (the base point).
+BARRIER_STATE_NAMES_BEFORE_BODY = BARRIER_STATE_NAMES[:-1]
 _IDX = {n: i for i, n in enumerate(BARRIER_STATE_NAMES)}
 
 
@@ -420,14 +423,22 @@ class BarrierState:
     evaluated: int
     total: int
     eval_ms: float = 0.0
+    body_offset: float = 0.0   # [m] evaluated at the body point this far ahead (the car's)
+
+    def eval_position(self) -> np.ndarray:
+        """Where the barrier was evaluated: the body point ``body_offset`` ahead of the
+        evaluated state's position along its yaw."""
+        e = self.eval_state
+        return e[:3] + self.body_offset * np.array([math.cos(e[3]), math.sin(e[3]), 0.0])
 
     def corrected(self, position: np.ndarray) -> Tuple[float, np.ndarray, np.ndarray]:
-        """First-order (plus Hessian) correction of (h, grad, hess) to a nearby position.
+        """First-order (plus Hessian) correction of (h, grad, hess) to a nearby position
+        (of the same body point: :meth:`eval_position` is where it was evaluated).
 
-        The robot moved from ``eval_state[:3]`` since the barrier was evaluated;
+        The point moved from there since the barrier was evaluated;
         h(p) ~= h + g.dp + 1/2 dp.H.dp and grad(p) ~= g + H dp.
         """
-        dp = np.asarray(position, dtype=float)[:3] - self.eval_state[:3]
+        dp = np.asarray(position, dtype=float)[:3] - self.eval_position()
         h = self.h_s + float(self.grad @ dp) + 0.5 * float(dp @ self.hessian @ dp)
         return h, self.grad + self.hessian @ dp, self.hessian
 
@@ -439,7 +450,8 @@ def barrier_state_to_msg(s: BarrierState) -> JointState:
                  ('bound_high', s.bound_high), ('min_rho', s.min_rho),
                  ('perception_active', 1.0 if s.perception_active else 0.0),
                  ('h_p', s.h_p if s.perception_active else 0.0), ('beta', s.beta),
-                 ('evaluated', s.evaluated), ('total', s.total), ('eval_ms', s.eval_ms)):
+                 ('evaluated', s.evaluated), ('total', s.total), ('eval_ms', s.eval_ms),
+                 ('body_offset', s.body_offset)):
         vals[_IDX[k]] = v
     vals[_IDX['grad_x']:_IDX['grad_z'] + 1] = s.grad
     vals[_IDX['hess_xx']:_IDX['hess_zz'] + 1] = (H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2],
@@ -459,12 +471,13 @@ def barrier_state_to_msg(s: BarrierState) -> JointState:
 def msg_to_barrier_state(msg: JointState) -> BarrierState:
     """Validate and decode; ValueError names what is wrong (names, sizes, finiteness)."""
     names = list(msg.name)
-    if names != list(BARRIER_STATE_NAMES):
+    legacy = names == list(BARRIER_STATE_NAMES_BEFORE_BODY)
+    if names != list(BARRIER_STATE_NAMES) and not legacy:
         missing = [n for n in BARRIER_STATE_NAMES if n not in names]
         raise ValueError('barrier state names do not match the encoding'
                          + (f' (missing {missing[:4]})' if missing else ' (order differs)'))
     v = np.asarray(msg.position, dtype=float)
-    if v.shape != (len(BARRIER_STATE_NAMES),):
+    if v.shape != (len(names),):
         raise ValueError(f'barrier state has {v.size} values for {len(names)} names')
     if not np.all(np.isfinite(v)):
         bad = [n for n, x in zip(names, v) if not math.isfinite(x)]
@@ -486,7 +499,7 @@ def msg_to_barrier_state(msg: JointState) -> BarrierState:
         h_p=v[_IDX['h_p']], grad_p=v[_IDX['grad_p_x']:_IDX['grad_p_yaw'] + 1].copy(),
         eval_state=v[_IDX['eval_x']:_IDX['eval_v'] + 1].copy(), beta=v[_IDX['beta']],
         evaluated=int(v[_IDX['evaluated']]), total=int(v[_IDX['total']]),
-        eval_ms=v[_IDX['eval_ms']])
+        eval_ms=v[_IDX['eval_ms']], body_offset=0.0 if legacy else float(v[_IDX['body_offset']]))
 
 
 # --------------------------------------------------------------------------- commands
