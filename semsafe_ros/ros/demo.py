@@ -60,11 +60,22 @@ def bounding_radius(radius: float = ROBOT_RADIUS, wheelbase: float = WHEELBASE) 
     return float(np.max(np.linalg.norm(body.balls[:, :2], axis=1) + body.balls[:, 3]))
 
 
+def body_balls(radius: float = ROBOT_RADIUS, wheelbase: float = WHEELBASE):
+    """(offsets ahead of the rear axle, radius) of the balls that cover the simulated car's
+    footprint (control.body.CarFootprint, the simulator's ground-truth body): the barrier
+    node's body_offsets and robot_radius, so h_s >= 0 at every ball means no contact."""
+    from semsafe_ros.control.body import CarFootprint
+    fp = CarFootprint.of(wheelbase, radius)
+    return [float(d) for d in fp.offsets], float(fp.ball_radius)
+
+
 def graph_overrides(kind: str, seed: int, perception: bool, sim_seconds: float,
                     annotations: str, dt: float = 0.05) -> dict:
     """Per-node parameter overrides of the demo (on top of config/semsafe.yaml)."""
     ext = _extrinsic(CAMERA_PITCH)
-    r_safe = round(bounding_radius(), 4)
+    r_safe = round(bounding_radius(), 4)   # the planner's: one disk the whole car fits in
+    offsets, r_ball = body_balls()
+    body = '[' + ','.join(f'{d:.5f}' for d in offsets) + ']'
     sim_t = ['use_sim_time:=true']
     return {
         'gaussian_mapper': sim_t + [f'camera_extrinsic:={ext}', 'publish_rate_hz:=1.0',
@@ -73,7 +84,9 @@ def graph_overrides(kind: str, seed: int, perception: bool, sim_seconds: float,
         # class-image path relabels by rendering and lagged far behind on 2 busy cores
         'semantic_labeler': sim_t + [f'annotation_file:={annotations}'],
         # the floor the car drives on is mapped too: not an obstacle
-        'barrier_node': sim_t + [f'robot_radius:={r_safe}', 'ground_z:=0.05', 'markers_rate_hz:=1.0',
+        # the barrier sees the car's body balls (the controller builds its row at the lowest)
+        'barrier_node': sim_t + [f'robot_radius:={r_ball:.5f}', f'body_offsets:={body}',
+                                 'ground_z:=0.05', 'markers_rate_hz:=1.0',
                                  f'camera_extrinsic:={ext}',
                                  f'perception.enabled:={str(perception).lower()}'],
         'astar_planner': sim_t + [f'robot_radius:={r_safe}', 'inflation_margin:=0.1', 'z_min:=-0.15',
