@@ -80,7 +80,7 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     from semsafe_ros.control.actuation import ackermann_drive
     from semsafe_ros.control.body import CarFootprint, critical_point
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
-    from semsafe_ros.control.dynamics import make_dynamics
+    from semsafe_ros.control.dynamics import Ackermann
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, path_length
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
@@ -89,9 +89,13 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
 
     goal = np.asarray(scene.goal if goal is None else goal, dtype=np.float64)
     gmap = controller_map(scene, p.semantic)
-    body = None
-    if p.dynamics == 'ackermann':   # the barrier of the car's body balls (control.body)
-        body = CarFootprint.of(make_dynamics('ackermann').wheelbase, p.robot_radius)
+    cfg = WorldConfig(dt=p.dt, actuator=ActuatorParams(delay=p.actuator_delay), seed=p.seed)
+    world = build_world(scene, p.dynamics, height=p.height, robot_radius=p.robot_radius,
+                        config=cfg, start=start, with_camera=False)
+    dyn = world.dyn
+    # the car's barrier is that of its body balls (control.body), the others' of one ball
+    body = (CarFootprint.of(dyn.wheelbase, p.robot_radius) if isinstance(dyn, Ackermann)
+            else None)
     barrier = SafetyBarrier(gmap, BarrierParams(
         epsilon=p.epsilon, robot_radius=p.robot_radius if body is None else body.ball_radius,
         opacity_min=p.opacity_min, margin=p.margin))
@@ -99,10 +103,6 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
         resolution=p.grid_resolution, z_min=0.02, z_max=2.0, opacity_min=p.opacity_min,
         robot_radius=p.robot_radius, inflation_margin=p.inflation_margin),
         bounds=(scene.bounds[0, 0], scene.bounds[0, 1], scene.bounds[1, 0], scene.bounds[1, 1]))
-    cfg = WorldConfig(dt=p.dt, actuator=ActuatorParams(delay=p.actuator_delay), seed=p.seed)
-    world = build_world(scene, p.dynamics, height=p.height, robot_radius=p.robot_radius,
-                        config=cfg, start=start, with_camera=False)
-    dyn = world.dyn
     plan = AStarPlanner(grid).plan(world.pose()[:2], goal[:2])
     if not plan.ok:
         raise ValueError(f'A* found no path from the start to the goal: {plan.reason}')

@@ -36,6 +36,7 @@ from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import JointState, PointCloud2
 from visualization_msgs.msg import Marker, MarkerArray
 
+from ..control.body import critical_point
 from . import convert as cv
 from .common import (LATEST_QOS, MAP_QOS, STATE_QOS, Diagnostics, LatencyStats, RateMeter,
                      Throttle, declare, extrinsic_matrix, OPTICAL_EXTRINSIC)
@@ -323,13 +324,9 @@ class BarrierNode(Node):
             self.log('warn', 'nomap', 'odometry but no labelled map yet: no barrier state sent '
                      '(the controller holds the robot)')
             return
-        try:
-            v, offset = None, 0.0
-            for d in self._body_offsets:   # the body point with the lowest certified bound
-                p = s.position + d * np.array([math.cos(s.yaw), math.sin(s.yaw), 0.0])
-                vd = barrier.evaluate(p)
-                if v is None or not vd.bound_low >= v.bound_low:
-                    v, offset = vd, d
+        try:   # the body point with the lowest certified bound
+            v, offset = critical_point(barrier.evaluate, (s.x, s.y, s.yaw), self._body_offsets,
+                                       s.z)
         except ValueError as e:   # no state sent: the controller's watchdog stops the robot
             self.diag.count('evaluations_failed')
             self.log('error', 'evaluate', f'barrier not evaluated at this odometry: {e}')

@@ -428,8 +428,9 @@ class BarrierState:
     def eval_position(self) -> np.ndarray:
         """Where the barrier was evaluated: the body point ``body_offset`` ahead of the
         evaluated state's position along its yaw."""
+        from ..control.body import body_point
         e = self.eval_state
-        return e[:3] + self.body_offset * np.array([math.cos(e[3]), math.sin(e[3]), 0.0])
+        return body_point((e[0], e[1], e[3]), self.body_offset, e[2])
 
     def corrected(self, position: np.ndarray) -> Tuple[float, np.ndarray, np.ndarray]:
         """First-order (plus Hessian) correction of (h, grad, hess) to a nearby position

@@ -261,9 +261,9 @@ class SplatCamera(_SimCamera):
             if len(px) > 1 and np.any(px[1:] < px[:-1]):   # the renderer gives pixel order
                 order = np.lexsort((self._camera_z(g, T), px))
                 g, px, w = g[order], px[order], w[order]
-            heavy, median = self._per_pixel(g, px, w, T)
+            heavy, median = self._per_pixel(px, w, self.depth_mode == 'median')
             cls[px[heavy]] = self._class[g[heavy]]
-            if self.depth_mode == 'median':
+            if median is not None:
                 depth = np.zeros(n_px)
                 depth[px[median]] = self._camera_z(g[median], T)
         seen = alpha >= self.min_alpha
@@ -278,15 +278,17 @@ class SplatCamera(_SimCamera):
     def _camera_z(self, g, T):
         return (self.gmap.means[g] - T[:3, 3]) @ T[:3, 2]
 
-    def _per_pixel(self, g, px, w, T):
+    def _per_pixel(self, px, w, median: bool):
         """Indices into the pairs (sorted by pixel, then front to back): each pixel's heaviest
-        pair, and its first pair at which the accumulated weight reaches ``min_alpha``
-        (pixels that never reach it have none)."""
+        pair, and with ``median`` its first pair at which the accumulated weight reaches
+        ``min_alpha`` (pixels that never reach it have none; None without ``median``)."""
         start = np.r_[0, np.flatnonzero(px[1:] != px[:-1]) + 1]
         size = np.diff(np.r_[start, len(px)])
         seg_max = np.repeat(np.maximum.reduceat(w, start), size)
         top = np.flatnonzero(w == seg_max)
         heavy = top[np.r_[True, px[top][1:] != px[top][:-1]]]
+        if not median:
+            return heavy, None
         cum = np.cumsum(w)
         hit = np.flatnonzero(cum - np.repeat(cum[start] - w[start], size) >= self.min_alpha)
         median = hit[np.r_[True, px[hit][1:] != px[hit][:-1]]] if len(hit) else hit
