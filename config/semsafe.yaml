@@ -120,6 +120,9 @@ cbf_controller:
     progress_window: 5.0       # [s] the perception row yields when the robot moved < progress_min in this long
     progress_min: 0.1          # [m]
     progress_hold: 5.0         # [s] for this long
+    backup_hold: 2.0           # [s] held at rest against the barrier this long: back up (0: never)
+    backup_distance: 0.3       # [m] per back-up, with the opposite lock
+    backup_speed: 0.2          # [m/s]
     lookahead: 0.3
     v_des: 0.5
     goal_tolerance: 0.05

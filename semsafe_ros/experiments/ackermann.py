@@ -56,6 +56,9 @@ class Settings:
     online: Sequence[str] = ('ours', 'safety-only')
     known_map: bool = True           # also the run on the ground-truth map, no perception
     sensing_period: float = 0.3      # [s] between camera frames and perception rows
+    # [s] held at rest against the barrier this long, the car backs up (control.recovery;
+    # 0: never, the runs before this setting)
+    backup_hold: float = 2.0
     seed: int = 0
     workers: int = 1
     cli: str = ''
@@ -69,7 +72,8 @@ class Settings:
         if not self.known_map and not self.online:
             raise ValueError(f'{NAME}: nothing to run (known_map false and no online methods)')
         if not (self.steps > 0 and self.dt > 0 and self.sensing_period >= self.dt
-                and self.actuator_delay >= 0 and self.contour_resolution > 0):
+                and self.actuator_delay >= 0 and self.contour_resolution > 0
+                and self.backup_hold >= 0):
             raise ValueError(f'{NAME}: invalid settings {self}')
 
     @classmethod
@@ -87,7 +91,8 @@ class Settings:
                           actuator_delay=self.actuator_delay, v_des=self.v_des,
                           epsilon=self.epsilon, margin=self.margin,
                           robot_radius=self.robot_radius, camera_every=every,
-                          perception_every=every, methods=tuple(self.online), seed=self.seed)
+                          perception_every=every, methods=tuple(self.online), seed=self.seed,
+                          backup_hold=self.backup_hold)
 
 
 def run(s: Settings, out_dir, progress=print) -> dict:
@@ -112,7 +117,8 @@ def run(s: Settings, out_dir, progress=print) -> dict:
         if s.known_map:
             lp = LoopParams(dynamics='ackermann', dt=s.dt, steps=s.steps, epsilon=s.epsilon,
                             margin=s.margin, robot_radius=s.robot_radius, v_des=s.v_des,
-                            actuator_delay=s.actuator_delay, seed=s.seed)
+                            actuator_delay=s.actuator_delay, backup_hold=s.backup_hold,
+                            seed=s.seed)
             r = run_loop(scene, lp)
             sm = dict(r.summary, scene=name, run=KNOWN, mean_h_p=math.nan, row_share=math.nan)
             per[KNOWN] = (r, sm)

@@ -148,6 +148,10 @@ class Settings:
     # runs before this setting): a doorway that observation shows wide enough is taken.
     replan_shorter: float = 1.0
     stall_time: float = 20.0         # [s] a run that moves < 0.1 m in this long has stopped
+    # The car: back up with the opposite lock once the safety row has held it at rest against
+    # what it faces for this long (control.recovery.BackUpRecovery; 0: never, the runs before
+    # this setting, where room 0 was a stand-off at its start for every method).
+    backup_hold: float = 2.0
     # What is known at the start.
     prior_fraction: float = 0.2      # of the ground-truth splat's Gaussians (floor removed)
     prior_std: float = 0.25          # [m] position std of a Gaussian no view has informed
@@ -561,6 +565,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import ReplanningPlanner
     from semsafe_ros.control.progress import ProgressGuard, ProgressParams
+    from semsafe_ros.control.recovery import BackUpRecovery, RecoveryParams
     from semsafe_ros.control.rows import RowGains
     from semsafe_ros.perception.caap import CaapField, CaapParams, normalised_uncertainty
     from semsafe_ros.perception.pose import CameraMount as PerceptionMount
@@ -631,6 +636,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     caap_value = None   # CAAP: the last evaluation; its row_at(pose) each step in between
     sigma = normalised_uncertainty(maps.gmap, maps.unc)
     back = int(round(s.stall_time / s.dt))   # steps in the stall window
+    recovery = (BackUpRecovery(dyn, RecoveryParams(hold_time=s.backup_hold))
+                if body is not None else None)
     for k in range(s.steps):
         x = world.x
         pose = world.pose()
@@ -646,6 +653,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
             bv, offset = maps.barrier.evaluate(dyn.position(x)), 0.0
         else:   # the car: the lowest of its body's balls, and the row there
             bv, offset = critical_point(maps.barrier.evaluate, x, body.offsets, dyn.z)
+            u_ref = recovery.update(k * s.dt, x, u_ref, bv.bound_low, bv.grad, offset)
         if method in PERCEIVING and k % s.perception_every == 0:
             tp = time.perf_counter()
             try:
@@ -706,6 +714,7 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     # steps whose row was left out by the ProgressGuard, and how often it cut in
     tr.summary['progress_held_fraction'] = held_for_progress / max(len(tr.h_s), 1)
     tr.summary['progress_stalls'] = guard.stalls
+    tr.summary['backups'] = recovery.backups if recovery is not None else 0
     if method == 'ours':
         tr.summary['perception_model'] = model_kw.get('model', 'exact')
     if progress:

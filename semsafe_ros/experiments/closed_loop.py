@@ -39,6 +39,8 @@ class LoopParams:
     inflation_margin: float = 0.1
     goal_tolerance: float = 0.3
     actuator_delay: float = 0.0
+    # the car backs up after this long held against what it faces (control.recovery; 0: never)
+    backup_hold: float = 2.0
     seed: int = 0
 
 
@@ -83,6 +85,7 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     from semsafe_ros.control.dynamics import Ackermann
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, path_length
+    from semsafe_ros.control.recovery import BackUpRecovery, RecoveryParams
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     from semsafe_ros.sim.collision import MeshCollision
     from semsafe_ros.sim.world import ActuatorParams, WorldConfig, build_world
@@ -113,7 +116,9 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     T, poses, hs, us, urefs, clear, ms = [0.0], [world.pose()], [], [], [], [], []
     cls = {k: [v[0]] for k, v in gt.distance_by_class(world.pose()[None, :3]).items()} if gt else {}
     failures, goal_t = 0, None
-    for _ in range(p.steps):
+    recovery = (BackUpRecovery(dyn, RecoveryParams(hold_time=p.backup_hold))
+                if body is not None else None)
+    for k in range(p.steps):
         x = world.x
         u_ref = pp(dyn, x, path)
         t0 = time.perf_counter()
@@ -121,6 +126,7 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
             bv, offset = barrier.evaluate(dyn.position(x)), 0.0
         else:
             bv, offset = critical_point(barrier.evaluate, x, body.offsets, dyn.z)
+            u_ref = recovery.update(k * p.dt, x, u_ref, bv.bound_low, bv.grad, offset)
         r = ctrl.step(x, u_ref, bv, safety_offset=offset)
         ms.append((time.perf_counter() - t0) * 1e3)
         failures += int(not r.ok)
@@ -154,6 +160,7 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
         'qp_failures': failures, 'step_ms_median': float(np.median(res.step_ms)),
         'min_distance_by_class': {k: float(v.min()) for k, v in res.class_distance.items()},
         'steps': len(res.h_s),
+        'backups': recovery.backups if recovery is not None else 0,
     }
     return res
 

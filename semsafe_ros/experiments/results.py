@@ -28,7 +28,9 @@ NOT_COMPARED = ('workers', 'cli')
 # Settings added to an experiment with a default that does what the runs before them did: a
 # run that predates one is read as having had this value.
 AS_BEFORE = {
-    'active-perception': {'dynamics': 'unicycle', 'actuator_delay': 0.0, 'camera_model': 'mesh'},
+    'active-perception': {'dynamics': 'unicycle', 'actuator_delay': 0.0, 'camera_model': 'mesh',
+                          'backup_hold': 0.0},
+    'ackermann': {'backup_hold': 0.0},
 }
 
 SECTION = 'section.md'   # docs/results/<run>/section.md: one run's part of RESULTS.md

@@ -90,6 +90,14 @@ class CbfControllerNode(Node):
                                     'perception row [m]', 0.0, 100.0)
         P['progress_hold'] = declare(self, 'progress_hold', 5.0, 'how long the perception '
                                      'row stays out after a stall [s]', 0.0, 600.0)
+        P['backup_hold'] = declare(self, 'backup_hold', 2.0, 'back up with the opposite lock '
+                                   'once the safety row has held the car at rest against what '
+                                   'it faces this long [s] (0: never; docs/control.md)', 0.0,
+                                   600.0)
+        P['backup_distance'] = declare(self, 'backup_distance', 0.3, 'how far each back-up '
+                                       'reverses [m]', 0.01, 10.0)
+        P['backup_speed'] = declare(self, 'backup_speed', 0.2, 'reverse speed of a back-up '
+                                    '(at most -v_min) [m/s]', 0.01, 10.0)
         P['lookahead'] = declare(self, 'lookahead', 0.3, 'pure-pursuit lookahead [m]', 0.01,
                                  10.0)
         P['v_des'] = declare(self, 'v_des', 0.5, 'cruise speed [m/s]', 0.0, 50.0)
@@ -108,6 +116,7 @@ class CbfControllerNode(Node):
         from ..control.dynamics import Ackermann
         from ..control.nominal import PurePursuit
         from ..control.progress import ProgressGuard, ProgressParams
+        from ..control.recovery import BackUpRecovery, RecoveryParams
         from ..control.rows import RowGains
         self.dyn = Ackermann(wheelbase=P['wheelbase'], v_min=P['v_min'], v_max=P['v_max'],
                              a_max=P['a_max'], a_brake=P['a_brake'], steer_max=P['steer_max'])
@@ -119,6 +128,10 @@ class CbfControllerNode(Node):
                                    goal_tolerance=P['goal_tolerance'])
         self.progress = ProgressGuard(ProgressParams(P['progress_window'], P['progress_min'],
                                                      P['progress_hold']))
+        self.recovery = BackUpRecovery(self.dyn, RecoveryParams(
+            hold_time=P['backup_hold'], back_distance=P['backup_distance'],
+            back_speed=P['backup_speed'], max_time=max(4.0, 2.0 * P['backup_distance']
+                                                       / P['backup_speed'])))
         self.period = period
 
         self.odom = None        # cv.OdomState
@@ -241,9 +254,19 @@ class CbfControllerNode(Node):
             path = self.plan if self.plan is not None else np.array(
                 [[s.x, s.y, s.z], self.goal[:3]])
             u_ref = self.pursuit(self.dyn, x, path)
+        now = self.get_clock().now().nanoseconds * 1e-9
+        if self.goal is not None and not waiting:
+            n = self.recovery.backups
+            u_ref = self.recovery.update(now, x, u_ref, h, g, b.body_offset)
+            if self.recovery.backups > n:
+                self.diag.count('backups')
+                self.get_logger().info(f'held at rest against the barrier (h_s = {h:.3f}) for '
+                                       f'{self._p["backup_hold"]:g} s: backing up '
+                                       f'{self._p["backup_distance"]:g} m (backup_hold)')
+        else:
+            self.recovery.reset()
         perception = None
-        progressing = self.progress.update(self.get_clock().now().nanoseconds * 1e-9,
-                                           (s.x, s.y))
+        progressing = self.progress.update(now, (s.x, s.y))
         if self._p['use_perception'] and b.perception_active:
             if progressing:
                 perception = (b.h_p, b.grad_p)
