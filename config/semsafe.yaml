@@ -50,7 +50,7 @@ barrier_node:
     beta: 0.0            # 0: beta = log(M) / margin, recomputed as the map grows
     margin: 0.02
     robot_radius: 0.05
-    body_offsets: [0.0]    # the car: its footprint balls ahead of base_link, with robot_radius theirs
+    body_offsets: [0.0]    # the car: its footprint balls ahead of base_link, with robot_radius theirs (semsafe footprint prints both)
     opacity_min: 0.1
     tolerance: 0.0001
     backend: auto          # single-query barrier: auto (numba where it imports), numba, numpy

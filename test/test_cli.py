@@ -38,3 +38,27 @@ def test_missing_map_is_one_clear_line(tmp_path, capsys):
     assert main(['inspect', '--map', str(tmp_path / 'missing.ply')]) == 1
     err = capsys.readouterr().err
     assert 'map file not found' in err and 'Traceback' not in err
+
+
+def test_footprint_balls_cover_the_car(capsys):
+    import numpy as np
+    assert main(['footprint', '--length', '0.55', '--width', '0.3', '--rear-overhang', '0.1',
+                 '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    d, r = np.array(out['body_offsets']), out['robot_radius']
+    assert out['balls'] == len(d) == 2
+    # every point of the rectangle (x ahead of the origin, y sideways) is inside some ball
+    xs, ys = np.meshgrid(np.linspace(-0.1, 0.45, 56), np.linspace(-0.15, 0.15, 31))
+    gap = np.min(np.hypot(xs[..., None] - d, ys[..., None]), axis=-1)
+    assert gap.max() <= r
+    # the YAML lines paste into the barrier node's parameters
+    assert main(['footprint', '--length', '0.55', '--width', '0.3', '--rear-overhang',
+                 '0.1']) == 0
+    text = capsys.readouterr().out
+    assert f'robot_radius: {r}' in text and 'body_offsets: [0.0375, 0.3125]' in text
+
+
+def test_footprint_refuses_an_impossible_car(capsys):
+    assert main(['footprint', '--length', '0.5', '--width', '0.3',
+                 '--rear-overhang', '0.6']) == 2
+    assert 'rear-overhang' in capsys.readouterr().err

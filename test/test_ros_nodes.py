@@ -162,6 +162,38 @@ def test_malformed_barrier_states_stop_the_car():
         g.close()
 
 
+def test_held_against_the_barrier_the_car_backs_up():
+    """At rest with h_s = 0 and the goal straight into the obstacle: after backup_hold the
+    controller commands a reverse (the back-up is a nominal, the QP still filters it)."""
+    from semsafe_ros.ros.controller_node import CbfControllerNode
+    Drive, _, JointState, _ = _msgs()
+    g = Graph('backup')
+    try:
+        ctrl = g.add(CbfControllerNode, rate_hz=20.0, wait_for_plan=False, backup_hold=0.5)
+        g.listen('drive', Drive)
+        g.publish('goal_pose', cv.make_pose_stamped(2.0, 0.3), qos=MAP_QOS)
+        wall = cv.BarrierState(
+            stamp=5.0, frame_id='map', h_s=0.0, h_s_softmin=0.0, bound_low=0.0, bound_high=0.0,
+            min_rho=0.0, grad=np.array([-1.0, 0, 0]), hessian=np.zeros((3, 3)),
+            perception_active=False, h_p=0.0, grad_p=np.zeros(4),
+            eval_state=np.array([0, 0, 0, 0, 0.0]), beta=100.0, evaluated=1, total=1)
+        def reversing():
+            return any(m.drive.speed < -0.01 for _, m in g.got['drive'])
+        t0, k = time.monotonic(), 0
+        while time.monotonic() - t0 < 10 and not reversing():
+            g.publish('odom', odom_msg(0, 0, 0, 0, 0.0, 5.0 + k / 30))
+            wall.stamp = 5.0 + k / 30
+            g.publish('barrier_state', cv.barrier_state_to_msg(wall))
+            k += 1
+            time.sleep(1 / 30)
+        assert reversing() and ctrl.diag.counters.get('backups', 0) >= 1
+        # before the hold ran out it only stood there: never forward into the wall
+        assert all(m.drive.speed <= 1e-6 for _, m in g.got['drive'])
+        assert time.monotonic() - t0 >= 0.5
+    finally:
+        g.close()
+
+
 def test_perception_row_on(plant_map):
     """With perception.enabled the barrier state carries h_p and the controller uses it.
 

@@ -13,7 +13,8 @@ import logging
 import sys
 
 # Order shown in --help. Add a module name here when adding a subcommand.
-SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'label', 'sim', 'render', 'info']
+SUBCOMMANDS = ['inspect', 'smoke', 'bag', 'scene', 'barrier', 'bench', 'simulate', 'experiment', 'map', 'label', 'sim', 'render', 'info',
+               'footprint']
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
