@@ -45,3 +45,13 @@ def test_differences_name_removed_and_newer_settings():
     assert diff[-1].startswith('predates: dt')     # dt and the rest are not on that line
     assert differences_from_defaults('no-such', facts['settings']) is None
     assert differences_from_defaults('semantic', {}) is None
+
+
+def test_settings_added_since_read_as_what_the_run_did():
+    # a run from before the car's back-up: the car's did not back up, a unicycle's could not
+    from semsafe_ros.experiments.results import compare_to_defaults
+    car, _ = compare_to_defaults('active-perception', {'dynamics': 'ackermann', 'steps': '1200'})
+    assert 'backup_hold=0.0 (now 2.0)' in car
+    uni, newer = compare_to_defaults('active-perception', {'steps': '1200'})
+    assert not any(c.startswith('backup_hold') for c in uni) and 'backup_hold' not in newer
+    assert 'camera_model' not in newer and 'dynamics' not in newer

@@ -1005,7 +1005,7 @@ def paired_report(results) -> str:
             continue
         line = (f'{m}: reached {sum(r["reached"] for r in rs)}/{len(rs)}, median speed '
                 f'{_median([r["mean_speed"] for r in rs]):.3f} m/s')
-        if 'slowed_fraction' in rs[0]:
+        if 'slowed_fraction' in rs[0] and np.isfinite(rs[0]['slowed_fraction']):
             line += f', median slowed_fraction {_median([r["slowed_fraction"] for r in rs]):.3f}'
         if m in PERCEIVING:
             hp = [r['mean_h_p'] for r in rs if np.isfinite(r.get('mean_h_p', math.nan))]
@@ -1085,7 +1085,19 @@ def _setup_note(s: Settings) -> str:
             + (' and faces the path' if s.trigger_facing else ''))
     risk = (' + each Gaussian\'s AV@R uncertainty term (0.1 m classes, <= 0.5 m; the plain '
             'inflation where that leaves no path)' if s.risk_inflation else '')
-    return (f'Unicycle (v <= {s.v_des} m/s, |omega| <= 1.5 rad/s, dt = {s.dt} s), A* '
+    if s.dynamics == 'ackermann':
+        from semsafe_ros.control.dynamics import Ackermann
+        car = Ackermann()
+        body = car_body(car, s)
+        robot = (f'Ackermann car (wheelbase {car.wheelbase} m, v in [{car.v_min}, {car.v_max}] '
+                 f'm/s, |steer| <= {car.steer_max} rad, dt = {s.dt} s, actuator delay '
+                 f'{s.actuator_delay} s; its body {body.count} balls of {body.ball_radius:.3f} m, '
+                 'the HOCBF safety row at the lowest'
+                 + (f'; backs up after {s.backup_hold:g} s held against the barrier'
+                    if s.backup_hold > 0 else '') + ')')
+    else:
+        robot = f'Unicycle (v <= {s.v_des} m/s, |omega| <= 1.5 rad/s, dt = {s.dt} s)'
+    return (f'{robot}, A* '
             f'(0.1 m grid, inflation r + {s.inflation_margin} m{risk}) replanned as the map '
             'grows + pure pursuit, '
             f'composite barrier (c = {1 - s.epsilon:.2f}, margin {s.margin}, r = '

@@ -26,10 +26,13 @@ the others differ.
 NOT_COMPARED = ('workers', 'cli')
 
 # Settings added to an experiment with a default that does what the runs before them did: a
-# run that predates one is read as having had this value.
+# run that predates one is read as having had this value, or what a callable of the run's
+# settings (as printed) returns: None where the setting could not have mattered to it.
 AS_BEFORE = {
     'active-perception': {'dynamics': 'unicycle', 'actuator_delay': 0.0, 'camera_model': 'mesh',
-                          'backup_hold': 0.0},
+                          # the back-up is the car's: a unicycle run is what today's would be
+                          'backup_hold': lambda run: (0.0 if run.get('dynamics') == 'ackermann'
+                                                      else None)},
     'ackermann': {'backup_hold': 0.0},
 }
 
@@ -88,9 +91,13 @@ def compare_to_defaults(experiment: Optional[str], settings: Dict[str, str]):
     say). None where that cannot be told (an unknown experiment, no Settings line)."""
     if experiment not in EXPERIMENTS or not settings:
         return None
-    settings = {**{k: _printed(v) for k, v in AS_BEFORE.get(experiment, {}).items()}, **settings}
     defaults = {f.name: _printed(f.default) for f in dataclasses.fields(load(experiment).Settings)
                 if f.default is not dataclasses.MISSING and f.name not in NOT_COMPARED}
+    before = {}
+    for k, v in AS_BEFORE.get(experiment, {}).items():
+        v = v({**before, **settings}) if callable(v) else v
+        before[k] = defaults.get(k) if v is None else _printed(v)
+    settings = {**before, **settings}
     changed = [f'{k}={settings[k]} (now {v})' for k, v in defaults.items()
                if k in settings and settings[k] != v]
     changed += [f'{k}={v} (no longer a setting)' for k, v in settings.items()
