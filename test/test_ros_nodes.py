@@ -27,6 +27,15 @@ def _qp(msg):
     return dict(zip(msg.name, msg.position))
 
 
+def wall_ahead(h: float):
+    """A barrier state at the origin h from a wall across +x (h falls going forward)."""
+    return cv.BarrierState(
+        stamp=5.0, frame_id='map', h_s=h, h_s_softmin=h, bound_low=h, bound_high=h,
+        min_rho=h, grad=np.array([-1.0, 0, 0]), hessian=np.zeros((3, 3)),
+        perception_active=False, h_p=0.0, grad_p=np.zeros(4),
+        eval_state=np.array([0, 0, 0, 0, 0.0]), beta=100.0, evaluated=1, total=1)
+
+
 @pytest.fixture(scope='module')
 def plant_cloud(plant_map):
     return cv.map_to_cloud(plant_map, 0.0, 'map')
@@ -132,11 +141,7 @@ def test_malformed_barrier_states_stop_the_car():
         ctrl = g.add(CbfControllerNode, rate_hz=20.0)
         g.listen('cbf_qp/state', JointState)
         g.publish('goal_pose', cv.make_pose_stamped(2.0, 0.0), qos=MAP_QOS)
-        good = cv.BarrierState(
-            stamp=5.0, frame_id='map', h_s=0.5, h_s_softmin=0.5, bound_low=0.5, bound_high=0.5,
-            min_rho=0.5, grad=np.array([-1.0, 0, 0]), hessian=np.zeros((3, 3)),
-            perception_active=False, h_p=0.0, grad_p=np.zeros(4),
-            eval_state=np.array([0, 0, 0, 0, 0.0]), beta=100.0, evaluated=1, total=1)
+        good = wall_ahead(0.5)
         bad_names = cv.barrier_state_to_msg(good)
         bad_names.name = list(bad_names.name)
         bad_names.name[0] = 'h'
@@ -172,11 +177,7 @@ def test_held_against_the_barrier_the_car_backs_up():
         ctrl = g.add(CbfControllerNode, rate_hz=20.0, wait_for_plan=False, backup_hold=0.5)
         g.listen('drive', Drive)
         g.publish('goal_pose', cv.make_pose_stamped(2.0, 0.3), qos=MAP_QOS)
-        wall = cv.BarrierState(
-            stamp=5.0, frame_id='map', h_s=0.0, h_s_softmin=0.0, bound_low=0.0, bound_high=0.0,
-            min_rho=0.0, grad=np.array([-1.0, 0, 0]), hessian=np.zeros((3, 3)),
-            perception_active=False, h_p=0.0, grad_p=np.zeros(4),
-            eval_state=np.array([0, 0, 0, 0, 0.0]), beta=100.0, evaluated=1, total=1)
+        wall = wall_ahead(0.0)
         def reversing():
             return any(m.drive.speed < -0.01 for _, m in g.got['drive'])
         t0, k = time.monotonic(), 0
