@@ -116,6 +116,7 @@ cbf_controller:
     k2: 2.0
     gamma_p: 1.0
     lambda_delta: 10.0
+    mean_hessian_retry_h: 0.1  # [m] an infeasible safety row at h_s >= this is retried with the mean Hessian (a soft-min ridge)
     perception_min_h_s: 0.15   # [m] no information seeking closer than this (demo: 3/6 -> 6/6 runs reach the goal, docs/ros.md)
     progress_window: 5.0       # [s] the perception row yields when the robot moved < progress_min in this long
     progress_min: 0.1          # [m]

@@ -144,6 +144,36 @@ def test_infeasible_brakes_and_flags():
     assert not np.allclose(r.u, r.u_ref)
 
 
+def ridge(h, spike=-100.0):
+    """A soft-min ridge across the car's heading h from anything: the switching term makes
+    e^T H e very negative; the Gaussians' own Hessians (hessian_mean) are flat."""
+    hess = np.diag([spike, 0.0, 0.0])
+    return SimpleNamespace(h_s=h, bound_low=h, bound_high=h, grad=np.array([0.0, 1.0, 0.0]),
+                           hessian=hess, hessian_mean=np.zeros((3, 3)))
+
+
+def test_a_ridge_far_from_anything_is_retried_with_the_mean_hessian():
+    car = Ackermann()
+    x, u_ref = np.array([0.0, 0.0, 0.0, 0.5]), np.array([0.0, 0.01])
+    never = CbfQpController(car, QpParams(mean_hessian_retry_h=np.inf))
+    r = never.step(x, u_ref, ridge(0.5))
+    assert r.status == INFEASIBLE and r.fallback_used           # full brake, full lock
+    assert abs(r.u[1]) == pytest.approx(car.tan_max)
+    r = CbfQpController(car).step(x, u_ref, ridge(0.5))
+    assert r.ok and r.status == SOLVED and 'safety_mean_hessian' in r.active
+    assert r.u == pytest.approx(u_ref, abs=1e-6)                 # the flat row lets it through
+    # near an obstacle, or without the mean Hessian, the exact row's fallback stays
+    assert CbfQpController(car).step(x, u_ref, ridge(0.05)).status == INFEASIBLE
+    bv = ridge(0.5)
+    assert CbfQpController(car).step(x, u_ref, (bv.h_s, bv.grad, bv.hessian)).status == INFEASIBLE
+    # and a row the mean Hessian cannot meet either still falls back
+    bad = ridge(0.5)
+    bad.hessian_mean = bad.hessian
+    assert CbfQpController(car).step(x, u_ref, bad).status == INFEASIBLE
+    with pytest.raises(ValueError, match='mean_hessian_retry_h'):
+        QpParams(mean_hessian_retry_h=float('nan'))
+
+
 def test_nan_inputs_stop_safely():
     for dyn, x in [(DoubleIntegrator(), np.r_[0, 0, 0, 0.5, 0, 0]), (Unicycle(), np.zeros(3)),
                    (Ackermann(), np.r_[0, 0, 0, 0.5])]:

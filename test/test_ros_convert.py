@@ -175,10 +175,26 @@ def test_barrier_state_body_offset_round_trip_and_states_recorded_before_it():
     h, _, _ = back.corrected(back.eval_position())
     assert h == pytest.approx(s.h_s)
     old = cv.barrier_state_to_msg(_state())
-    old.name, old.position = list(old.name)[:-1], list(old.position)[:-1]
+    old.name, old.position = list(old.name)[:-7], list(old.position)[:-7]
     assert old.name == list(cv.BARRIER_STATE_NAMES_BEFORE_BODY)
     legacy = cv.msg_to_barrier_state(old)
     assert legacy.body_offset == 0.0 and legacy.h_s == pytest.approx(_state().h_s)
+    assert legacy.hessian_mean is None
+
+
+def test_barrier_state_mean_hessian_round_trip_and_states_recorded_before_it():
+    hm = np.array([[0.5, 0.1, 0.0], [0.1, 0.4, 0.0], [0.0, 0.0, 0.2]])
+    back = cv.msg_to_barrier_state(cv.barrier_state_to_msg(_state(hessian_mean=hm)))
+    np.testing.assert_allclose(back.hessian_mean, hm)
+    # none given: the full Hessian is sent in its place (a retry with it changes nothing)
+    np.testing.assert_allclose(
+        cv.msg_to_barrier_state(cv.barrier_state_to_msg(_state())).hessian_mean,
+        _state().hessian)
+    old = cv.barrier_state_to_msg(_state(body_offset=0.2, hessian_mean=hm))
+    old.name, old.position = list(old.name)[:-6], list(old.position)[:-6]
+    assert old.name == list(cv.BARRIER_STATE_NAMES_BEFORE_MEAN_HESSIAN)
+    legacy = cv.msg_to_barrier_state(old)
+    assert legacy.hessian_mean is None and legacy.body_offset == pytest.approx(0.2)
 
 
 @pytest.mark.parametrize('damage,match', [

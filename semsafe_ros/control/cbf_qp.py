@@ -75,6 +75,16 @@ class QpParams:
     # row per Gaussian never sees). Only the row's local model changes: meant with the
     # sampled-data certificate, which does not use the curvature (docs/control.md).
     row_hessian: str = 'full'
+    # The relative-degree-2 row (the car's HOCBF; not the braking form) that no input in the
+    # box can meet at h >= this [m] is retried once with BarrierValue.hessian_mean (the rows
+    # 'mean' builds) before the fallback; inf: never (the runs before this setting). At a
+    # soft-min ridge the switching term -beta Cov_w(grad rho_i) makes v^T H v ~ -beta |dg|^2
+    # for a centimetre: with the car at 0.5 m/s 0.4-0.7 m from anything the full row was
+    # infeasible and the fallback sent full brake and full lock for a step or two. The mean
+    # Hessian is the weighted mean of the Gaussians' own second-order terms, the row a
+    # per-Gaussian barrier builds in the limit of a sharp soft-min. Below this h the
+    # fallback stays (the input that comes closest to the exact row).
+    mean_hessian_retry_h: float = 0.1
 
     def __post_init__(self):
         if not (self.lambda_delta > 0 and self.tol > 0 and self.dt > 0 and self.max_iter > 0):
@@ -85,6 +95,8 @@ class QpParams:
             raise ValueError(f"QpParams.safety_form must be 'hocbf' or 'braking', got {self.safety_form!r}")
         if self.row_hessian not in ('full', 'mean'):
             raise ValueError(f"QpParams.row_hessian must be 'full' or 'mean', got {self.row_hessian!r}")
+        if math.isnan(self.mean_hessian_retry_h):
+            raise ValueError('QpParams.mean_hessian_retry_h must be a number (inf: never)')
 
 
 @dataclass
@@ -97,7 +109,7 @@ class QpResult:
     stop: bool                    # the state was not usable: downstream should command zero speed
     h_s: float
     h_p: Optional[float]
-    active: tuple                 # names of active constraints: 'safety', 'perception', 'u_min[j]', 'u_max[j]'; 'safety_relaxed' (QpParams.relax_infeasible)
+    active: tuple                 # names of active constraints: 'safety', 'perception', 'u_min[j]', 'u_max[j]'; 'safety_relaxed' (QpParams.relax_infeasible), 'safety_mean_hessian' (QpParams.mean_hessian_retry_h)
     solve_ms: float               # piqp update + solve, wall clock
     step_ms: float                # whole step: rows, solve, check
     iterations: int
@@ -133,11 +145,19 @@ def _finite(*arrays) -> bool:
 
 
 def unpack_safety(safety):
-    """(h, grad, hess) from a tuple or a BarrierValue (whose certified ``bound_low`` is used as h)."""
+    """(h, grad, hess) from a tuple (h, grad, hess[, hess_mean]) or a BarrierValue (whose
+    certified ``bound_low`` is used as h)."""
     if hasattr(safety, 'bound_low'):
         return float(safety.bound_low), np.asarray(safety.grad, float), np.asarray(safety.hessian, float)
-    h, grad, hess = safety
+    h, grad, hess = safety[:3]
     return float(h), np.asarray(grad, float), np.asarray(hess, float)
+
+
+def _hessian_mean(safety):
+    """BarrierValue.hessian_mean, the 4th item of a tuple, or None."""
+    if hasattr(safety, 'bound_low'):
+        return getattr(safety, 'hessian_mean', None)
+    return safety[3] if len(safety) > 3 else None
 
 
 class CbfQpController:
@@ -211,7 +231,9 @@ class CbfQpController:
              safety_offset: float = 0.0) -> QpResult:
         """Filter u_ref at state x.
 
-        safety: (h_s, grad (3,), hess (3,3)) w.r.t. the position, or a BarrierValue.
+        safety: (h_s, grad (3,), hess (3,3)[, hess_mean (3,3)]) w.r.t. the position, or a
+        BarrierValue (hess_mean: its ``hessian_mean``, QpParams.row_hessian and
+        mean_hessian_retry_h).
         safety_offset (Ackermann): the barrier is that of the body point this far ahead of
         the rear axle (:func:`semsafe_ros.control.body.critical_point`); the row is built
         there with the nominal's curvature held in its second-order terms
@@ -232,8 +254,9 @@ class CbfQpController:
         x = np.asarray(x, dtype=float)
         u_ref = np.asarray(u_ref, dtype=float).reshape(-1)
         h, grad, hess = unpack_safety(safety)
-        if self.params.row_hessian == 'mean' and getattr(safety, 'hessian_mean', None) is not None:
-            hess = np.asarray(safety.hessian_mean, float)
+        hess_mean = _hessian_mean(safety)
+        if self.params.row_hessian == 'mean' and hess_mean is not None:
+            hess = np.asarray(hess_mean, float)
         if perception is not None and not h >= self.params.perception_min_h_s:
             perception = None   # too close for information seeking (QpParams.perception_min_h_s)
         h_p, grad_p = (None, None) if perception is None else (float(perception[0]),
@@ -246,23 +269,35 @@ class CbfQpController:
         if not _finite(x, u_ref, None if no_obstacle else h, grad, hess, h_p, grad_p):
             return self._fallback(x, grad, NAN_INPUT, u_ref, h, h_p, t0, stop=True)
 
-        if no_obstacle:
-            a_s, b_s = np.zeros(m), -1.0
-        elif self.braking:
-            a_s, b_s = braking_row(self.dyn, x, h, grad, hess, self.params.gains, self.params.dt)
-        elif safety_offset:
-            if not isinstance(self.dyn, Ackermann) or not math.isfinite(safety_offset):
-                raise ValueError(f'safety_offset is a finite body-point offset of the Ackermann '
-                                 f'model, got {safety_offset!r} for {self.dyn.name}')
-            kappa = min(max(float(u_ref[1]), -self.dyn.tan_max), self.dyn.tan_max)
-            a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains,
+        if safety_offset and (not isinstance(self.dyn, Ackermann)
+                              or not math.isfinite(safety_offset)):
+            raise ValueError(f'safety_offset is a finite body-point offset of the Ackermann '
+                             f'model, got {safety_offset!r} for {self.dyn.name}')
+
+        def row(hess):
+            if no_obstacle:
+                return np.zeros(m), -1.0
+            if self.braking:
+                return braking_row(self.dyn, x, h, grad, hess, self.params.gains, self.params.dt)
+            if safety_offset:
+                kappa = min(max(float(u_ref[1]), -self.dyn.tan_max), self.dyn.tan_max)
+                return safety_row(self.dyn, x, h, grad, hess, self.params.gains,
                                   offset=safety_offset, curvature=kappa)
-        else:
-            a_s, b_s = safety_row(self.dyn, x, h, grad, hess, self.params.gains)
+            return safety_row(self.dyn, x, h, grad, hess, self.params.gains)
+
+        a_s, b_s = row(hess)
         lo, hi = self.dyn.input_bounds(x)
         # Best achievable a_s . u over the box: if it is short of b_s no input keeps the row.
         best = float(np.maximum(a_s * lo, a_s * hi).sum())
-        relaxed = False
+        relaxed = mean_retry = False
+        if (best < b_s - tol and not self.braking and not no_obstacle
+                and h >= self.params.mean_hessian_retry_h and self.params.row_hessian == 'full'
+                and hess_mean is not None and _finite(hess_mean)):
+            # QpParams.mean_hessian_retry_h: the ridge's switching term out of the row
+            a_m, b_m = row(np.asarray(hess_mean, float))
+            best_m = float(np.maximum(a_m * lo, a_m * hi).sum())
+            if best_m >= b_m - tol:
+                a_s, b_s, best, mean_retry = a_m, b_m, best_m, True
         if best < b_s - tol and self.braking and self.params.relax_infeasible \
                 and certify is not None and not no_obstacle:
             # QpParams.relax_infeasible: d/dt psi_1 + k2 psi_1 >= 0 becomes
@@ -318,6 +353,8 @@ class CbfQpController:
             active.append('safety')
         if relaxed:
             active.append('safety_relaxed')
+        if mean_retry:
+            active.append('safety_mean_hessian')
         if perception is not None and (delta > 1e-6 or float(G[1, :m] @ u) + delta - hl[1] <= act_tol):
             active.append('perception')
         span = np.maximum(hi - lo, 1e-12)

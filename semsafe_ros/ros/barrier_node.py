@@ -348,7 +348,8 @@ class BarrierNode(Node):
             perception_active=ha, h_p=pa, grad_p=gp,
             eval_state=np.array([s.x, s.y, s.z, s.yaw, s.v]), beta=v.beta,
             evaluated=v.evaluated, total=v.total,
-            eval_ms=1e3 * (time.perf_counter() - t0), body_offset=offset)
+            eval_ms=1e3 * (time.perf_counter() - t0), body_offset=offset,
+            hessian_mean=v.hessian_mean)
         try:
             out = cv.barrier_state_to_msg(state)
         except ValueError as e:

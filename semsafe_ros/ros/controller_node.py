@@ -80,6 +80,11 @@ class CbfControllerNode(Node):
         P['gamma_p'] = declare(self, 'gamma_p', 1.0, 'perception row gain [1/s]', 1e-3, 1e3)
         P['lambda_delta'] = declare(self, 'lambda_delta', 10.0, 'perception slack weight',
                                     1e-6, 1e6)
+        P['mean_hessian_retry_h'] = declare(self, 'mean_hessian_retry_h', 0.1, 'a safety row '
+                                            'no input meets at h_s >= this is retried with '
+                                            "the barrier's mean Hessian (a soft-min ridge; "
+                                            'docs/control.md) before the fallback [m] (1e6: '
+                                            'never)', -1e6, 1e6)
         P['perception_min_h_s'] = declare(self, 'perception_min_h_s', 0.15, 'the perception '
                                           'row is used only while h_s is at least this [m]',
                                           -1e6, 1e6)
@@ -123,6 +128,7 @@ class CbfControllerNode(Node):
         self.qp = CbfQpController(self.dyn, QpParams(
             gains=RowGains(k1=P['k1'], k2=P['k2'], gamma_p=P['gamma_p']),
             lambda_delta=P['lambda_delta'], dt=period,
+            mean_hessian_retry_h=P['mean_hessian_retry_h'],
             perception_min_h_s=P['perception_min_h_s']))
         self.pursuit = PurePursuit(lookahead=P['lookahead'], v_des=P['v_des'],
                                    goal_tolerance=P['goal_tolerance'])
@@ -272,7 +278,8 @@ class CbfControllerNode(Node):
                 perception = (b.h_p, b.grad_p)
             else:   # no progress with the row: the task goes first for a while
                 self.diag.count('perception_progress_holds')
-        res = self.qp.step(x, u_ref, safety=(h, g, H), perception=perception,
+        safety = (h, g, H) if b.hessian_mean is None else (h, g, H, b.hessian_mean)
+        res = self.qp.step(x, u_ref, safety=safety, perception=perception,
                            safety_offset=b.body_offset)
         if res.stop:
             self.publish_stop(f'controller: {res.status}', res)

@@ -398,9 +398,15 @@ BARRIER_STATE_NAMES = (
     'beta', 'evaluated', 'total',                       # Gaussians evaluated / in the map
     'eval_ms',                  # evaluation time in the barrier node
     'body_offset',              # [m] the body point ahead of eval_x/y (along eval_yaw) it is for
+    # the soft-min's Hessian without its switching term (BarrierValue.hessian_mean; the
+    # controller's retry of a row infeasible at a ridge, QpParams.mean_hessian_retry_h)
+    'hess_mean_xx', 'hess_mean_xy', 'hess_mean_xz', 'hess_mean_yy', 'hess_mean_yz',
+    'hess_mean_zz',
 )
-# States recorded before body_offset was added decode with body_offset 0 (the base point).
-BARRIER_STATE_NAMES_BEFORE_BODY = BARRIER_STATE_NAMES[:-1]
+# States recorded before body_offset was added decode with body_offset 0 (the base point),
+# and before the mean Hessian was with none (hessian_mean None: no retry).
+BARRIER_STATE_NAMES_BEFORE_MEAN_HESSIAN = BARRIER_STATE_NAMES[:-6]
+BARRIER_STATE_NAMES_BEFORE_BODY = BARRIER_STATE_NAMES_BEFORE_MEAN_HESSIAN[:-1]
 _IDX = {n: i for i, n in enumerate(BARRIER_STATE_NAMES)}
 
 
@@ -424,6 +430,7 @@ class BarrierState:
     total: int
     eval_ms: float = 0.0
     body_offset: float = 0.0   # [m] evaluated at the body point this far ahead (the car's)
+    hessian_mean: Optional[np.ndarray] = None   # (3, 3), None: not sent (encoded as hessian)
 
     def eval_position(self) -> np.ndarray:
         """Where the barrier was evaluated: the body point ``body_offset`` ahead of the
@@ -444,6 +451,14 @@ class BarrierState:
         return h, self.grad + self.hessian @ dp, self.hessian
 
 
+def _sym6(H) -> tuple:
+    return H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2], H[2, 2]
+
+
+def _from_sym6(h) -> np.ndarray:
+    return np.array([[h[0], h[1], h[2]], [h[1], h[3], h[4]], [h[2], h[4], h[5]]])
+
+
 def barrier_state_to_msg(s: BarrierState) -> JointState:
     vals = np.zeros(len(BARRIER_STATE_NAMES))
     H = np.asarray(s.hessian, dtype=float)
@@ -455,8 +470,9 @@ def barrier_state_to_msg(s: BarrierState) -> JointState:
                  ('body_offset', s.body_offset)):
         vals[_IDX[k]] = v
     vals[_IDX['grad_x']:_IDX['grad_z'] + 1] = s.grad
-    vals[_IDX['hess_xx']:_IDX['hess_zz'] + 1] = (H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2],
-                                                 H[2, 2])
+    vals[_IDX['hess_xx']:_IDX['hess_zz'] + 1] = _sym6(H)
+    vals[_IDX['hess_mean_xx']:_IDX['hess_mean_zz'] + 1] = _sym6(
+        H if s.hessian_mean is None else np.asarray(s.hessian_mean, dtype=float))
     gp = s.grad_p if s.perception_active else np.zeros(4)
     vals[_IDX['grad_p_x']:_IDX['grad_p_yaw'] + 1] = gp
     vals[_IDX['eval_x']:_IDX['eval_v'] + 1] = s.eval_state
@@ -473,7 +489,8 @@ def msg_to_barrier_state(msg: JointState) -> BarrierState:
     """Validate and decode; ValueError names what is wrong (names, sizes, finiteness)."""
     names = list(msg.name)
     legacy = names == list(BARRIER_STATE_NAMES_BEFORE_BODY)
-    if names != list(BARRIER_STATE_NAMES) and not legacy:
+    no_mean = legacy or names == list(BARRIER_STATE_NAMES_BEFORE_MEAN_HESSIAN)
+    if names != list(BARRIER_STATE_NAMES) and not no_mean:
         missing = [n for n in BARRIER_STATE_NAMES if n not in names]
         raise ValueError('barrier state names do not match the encoding'
                          + (f' (missing {missing[:4]})' if missing else ' (order differs)'))
@@ -489,8 +506,7 @@ def msg_to_barrier_state(msg: JointState) -> BarrierState:
         raise ValueError('barrier state interval is empty (bound_low > bound_high)')
     if v[_IDX['beta']] <= 0:
         raise ValueError('barrier state beta must be positive')
-    h = v[_IDX['hess_xx']:_IDX['hess_zz'] + 1]
-    H = np.array([[h[0], h[1], h[2]], [h[1], h[3], h[4]], [h[2], h[4], h[5]]])
+    H = _from_sym6(v[_IDX['hess_xx']:_IDX['hess_zz'] + 1])
     return BarrierState(
         stamp=stamp_to_sec(msg.header.stamp), frame_id=msg.header.frame_id,
         h_s=v[_IDX['h_s']], h_s_softmin=v[_IDX['h_s_softmin']],
@@ -500,7 +516,9 @@ def msg_to_barrier_state(msg: JointState) -> BarrierState:
         h_p=v[_IDX['h_p']], grad_p=v[_IDX['grad_p_x']:_IDX['grad_p_yaw'] + 1].copy(),
         eval_state=v[_IDX['eval_x']:_IDX['eval_v'] + 1].copy(), beta=v[_IDX['beta']],
         evaluated=int(v[_IDX['evaluated']]), total=int(v[_IDX['total']]),
-        eval_ms=v[_IDX['eval_ms']], body_offset=0.0 if legacy else float(v[_IDX['body_offset']]))
+        eval_ms=v[_IDX['eval_ms']], body_offset=0.0 if legacy else float(v[_IDX['body_offset']]),
+        hessian_mean=None if no_mean else _from_sym6(
+            v[_IDX['hess_mean_xx']:_IDX['hess_mean_zz'] + 1]))
 
 
 # --------------------------------------------------------------------------- commands
