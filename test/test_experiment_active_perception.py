@@ -564,3 +564,22 @@ def test_barrier_check_opens_risk_cells_the_barrier_clears():
     assert np.array_equal(opened[ij[:, 0], ij[:, 1]], ok) and 0 < ok.sum() < len(ok)
     with pytest.raises(ValueError):
         ap.Settings(risk_check='nope')
+
+
+def test_the_car_held_at_room_0s_start_backs_up_out_of_it():
+    """Room 0's start leaves the car no room for the turn its path takes: the safety row holds
+    it at h_s ~ 0 facing furniture. With backup_hold it reverses and turns out of there; with
+    0 it stands (the runs before the back-up)."""
+    kw = dict(dynamics='ackermann', dt=0.05, steps=200, camera_every=6, perception_every=6,
+              actuator_delay=0.05, kinds=('room',))
+    held = ap.run_trial(ap.Settings(backup_hold=0.0, **kw), 'room', 0, 'safety-only')
+    freed = ap.run_trial(ap.Settings(**kw), 'room', 0, 'safety-only')
+    for tr in (held, freed):
+        assert not tr.collided and tr.clearance.min() > 0
+    assert held.summary['backups'] == 0 and freed.summary['backups'] >= 1
+    yaw = lambda tr: np.unwrap(tr.pose[:, 3])
+    # held: it stays where the row stopped it, its heading barely turned; freed: the
+    # multi-point turn swings the heading round and the car leaves the spot
+    assert np.ptp(held.pose[40:, 0]) < 0.05 and np.ptp(yaw(held)[40:]) < 0.1
+    assert np.ptp(yaw(freed)) > 0.5
+    assert np.linalg.norm(freed.pose[-1, :2] - held.pose[-1, :2]) > 0.3
