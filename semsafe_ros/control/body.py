@@ -16,6 +16,8 @@ from typing import Callable, Optional, Tuple
 
 import numpy as np
 
+from .dynamics import Ackermann
+
 
 @dataclass(frozen=True)
 class CarFootprint:
@@ -52,8 +54,17 @@ class CarFootprint:
         return -self.rear_overhang + step * (np.arange(self.count) + 0.5)
 
 
+def footprint_of(dyn, radius: float) -> Optional[CarFootprint]:
+    """The simulator's car of an Ackermann model (:meth:`CarFootprint.of`), or None for the
+    point models, whose barrier is the ball of ``radius`` at their position."""
+    return CarFootprint.of(dyn.wheelbase, radius) if isinstance(dyn, Ackermann) else None
+
+
 def body_point(x, offset: float, z: float) -> np.ndarray:
-    """The point ``offset`` m ahead of the rear axle of a car at state x = (x, y, theta, v)."""
+    """The point ``offset`` m ahead of the rear axle of a car at state x = (x, y, theta, v)
+    (offset 0: the position itself, for any planar state)."""
+    if offset == 0:
+        return np.array([x[0], x[1], z], dtype=float)
     return np.array([x[0] + offset * math.cos(x[2]), x[1] + offset * math.sin(x[2]), z])
 
 

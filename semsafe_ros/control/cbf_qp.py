@@ -79,7 +79,7 @@ class QpParams:
     # box can meet at h >= this [m] is retried once with BarrierValue.hessian_mean (the rows
     # 'mean' builds) before the fallback; inf: never (the runs before this setting). At a
     # soft-min ridge the switching term -beta Cov_w(grad rho_i) makes v^T H v ~ -beta |dg|^2
-    # for a centimetre: with the car at 0.5 m/s 0.4-0.7 m from anything the full row was
+    # over ~1/beta: with the car at 0.5 m/s 0.38-0.71 m from anything the full row was
     # infeasible and the fallback sent full brake and full lock for a step or two. The mean
     # Hessian is the weighted mean of the Gaussians' own second-order terms, the row a
     # per-Gaussian barrier builds in the limit of a sharp soft-min. Below this h the

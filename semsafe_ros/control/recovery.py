@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -33,14 +34,22 @@ class RecoveryParams:
     h_threshold: float = 0.02     # [m] h_s at the body point below this is against it
     back_distance: float = 0.3    # [m] of reversing per back-up
     back_speed: float = 0.2       # [m/s] (at most the car's |v_min|)
-    max_time: float = 4.0         # [s] a back-up ends after this long whatever its distance
+    # [s] a back-up ends after this long whatever its distance; None: twice the time its
+    # distance takes at its speed, at least 4 s
+    max_time: Optional[float] = None
 
     def __post_init__(self):
         vals = (self.hold_time, self.min_speed, self.h_threshold, self.back_distance,
-                self.back_speed, self.max_time)
+                self.back_speed, self.time_limit)
         if not (all(math.isfinite(v) for v in vals) and self.min_speed > 0
-                and self.back_distance > 0 and self.back_speed > 0 and self.max_time > 0):
+                and self.back_distance > 0 and self.back_speed > 0 and self.time_limit > 0):
             raise ValueError(f'invalid recovery parameters {self}')
+
+    @property
+    def time_limit(self) -> float:
+        if self.max_time is not None:
+            return float(self.max_time)
+        return max(4.0, 2.0 * self.back_distance / self.back_speed)
 
 
 class BackUpRecovery:
@@ -90,7 +99,7 @@ class BackUpRecovery:
         if self._backing is not None:
             t0, xy0, steer = self._backing
             gone = float(np.linalg.norm(np.asarray(x[:2], float) - xy0))
-            if gone < p.back_distance and t - t0 < p.max_time and t >= t0:
+            if gone < p.back_distance and t - t0 < p.time_limit and t >= t0:
                 v = float(x[3])
                 lo, hi = car.input_bounds(x)
                 a = car.speed_gain * (-min(p.back_speed, -car.v_min) - v)

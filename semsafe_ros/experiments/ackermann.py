@@ -96,7 +96,7 @@ class Settings:
 
 
 def run(s: Settings, out_dir, progress=print) -> dict:
-    from semsafe_ros.control.body import CarFootprint
+    from semsafe_ros.control.body import footprint_of
     from semsafe_ros.control.dynamics import Ackermann
     from semsafe_ros.safety.barrier import BarrierParams, SafetyBarrier
     from semsafe_ros.sim.scenes import make_scene
@@ -137,7 +137,7 @@ def run(s: Settings, out_dir, progress=print) -> dict:
         barrier = (per[shown][0].barrier if shown != KNOWN else SafetyBarrier(
             controller_map(scene), BarrierParams(
                 epsilon=s.epsilon, margin=s.margin,   # a ball of the car's body (control.body)
-                robot_radius=CarFootprint.of(Ackermann().wheelbase, s.robot_radius).ball_radius)))
+                robot_radius=footprint_of(Ackermann(), s.robot_radius).ball_radius)))
         lo, hi = scene.bounds
         xs = np.arange(lo[0], hi[0] + 1e-9, s.contour_resolution)
         ys = np.arange(lo[1], hi[1] + 1e-9, s.contour_resolution)

@@ -520,6 +520,7 @@ def sensing(scene, s: Settings, prior, seed: int):
     """(world, camera, mount, fusion, maps) of a trial: the simulated robot (``s.dynamics``)
     with its RGB-D camera and depth noise, the mapper with the prior loaded, and the maps
     derived from it (not yet updated from the mapper's map)."""
+    from semsafe_ros.control.body import footprint_of
     from semsafe_ros.mapping.fusion import FusionParams, GaussianFusion
     from semsafe_ros.render.camera import PinholeCamera
     from semsafe_ros.sim.sensors import CameraMount, DepthNoise
@@ -535,7 +536,7 @@ def sensing(scene, s: Settings, prior, seed: int):
     world = build_world(scene, s.dynamics, height=s.height, robot_radius=s.robot_radius,
                         config=cfg, **dyn_kw)
     cam = PinholeCamera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    body = car_body(world.dyn, s)
+    body = footprint_of(world.dyn, s.robot_radius)
     fusion = GaussianFusion(FusionParams(voxel_size=s.voxel_size, pixel_stride=2,
                                          max_depth=s.max_range, torch_threads=1,
                                          tangent_position_std=s.tangent_position_std),
@@ -545,21 +546,13 @@ def sensing(scene, s: Settings, prior, seed: int):
                                             None if body is None else body.ball_radius)
 
 
-def car_body(dyn, s: Settings):
-    """The car's footprint (control.body.CarFootprint, the simulator's body too), or None
-    for the unicycle, whose barrier is the ball of ``robot_radius`` at its position."""
-    from semsafe_ros.control.body import CarFootprint
-    from semsafe_ros.control.dynamics import Ackermann
-    return CarFootprint.of(dyn.wheelbase, s.robot_radius) if isinstance(dyn, Ackermann) else None
-
-
 def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
               keep_barrier: bool = False) -> Trial:
     """One closed-loop run of ``method`` in scene (kind, seed); with ``keep_barrier`` the
     trial keeps the safety barrier of its last map (``Trial.barrier``)."""
     import torch
     from semsafe_ros.control.actuation import ackermann_drive
-    from semsafe_ros.control.body import critical_point
+    from semsafe_ros.control.body import critical_point, footprint_of
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
     from semsafe_ros.control.closed_loop import GoalNominal
     from semsafe_ros.control.nominal import PurePursuit
@@ -580,7 +573,8 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
     world, cam, mount, fusion, maps = sensing(scene, s, prior, seed)
     intr, info_noise = camera_intrinsics(s), fusion.noise
     dyn = world.dyn
-    body = car_body(dyn, s)
+    body = footprint_of(dyn, s.robot_radius)   # the car's balls; None: one ball
+    offsets = (0.0,) if body is None else body.offsets
     maps.update(fusion.map)
     goal = np.asarray(scene.goal, float)
     nominal = GoalNominal(dyn, goal, planner=ReplanningPlanner(maps.grid,
@@ -649,10 +643,9 @@ def run_trial(s: Settings, kind: str, seed: int, method: str, progress=None,
             sigma = normalised_uncertainty(maps.gmap, maps.unc)
             MMS.append(1e3 * (time.perf_counter() - tm))
         u_ref = nominal(x)
-        if body is None:
-            bv, offset = maps.barrier.evaluate(dyn.position(x)), 0.0
-        else:   # the car: the lowest of its body's balls, and the row there
-            bv, offset = critical_point(maps.barrier.evaluate, x, body.offsets, dyn.z)
+        # the car: the lowest of its body's balls, and the row there
+        bv, offset = critical_point(maps.barrier.evaluate, x, offsets, dyn.z)
+        if recovery is not None:
             u_ref = recovery.update(k * s.dt, x, u_ref, bv.bound_low, bv.grad, offset)
         if method in PERCEIVING and k % s.perception_every == 0:
             tp = time.perf_counter()
@@ -1086,9 +1079,10 @@ def _setup_note(s: Settings) -> str:
     risk = (' + each Gaussian\'s AV@R uncertainty term (0.1 m classes, <= 0.5 m; the plain '
             'inflation where that leaves no path)' if s.risk_inflation else '')
     if s.dynamics == 'ackermann':
+        from semsafe_ros.control.body import footprint_of
         from semsafe_ros.control.dynamics import Ackermann
         car = Ackermann()
-        body = car_body(car, s)
+        body = footprint_of(car, s.robot_radius)
         robot = (f'Ackermann car (wheelbase {car.wheelbase} m, v in [{car.v_min}, {car.v_max}] '
                  f'm/s, |steer| <= {car.steer_max} rad, dt = {s.dt} s, actuator delay '
                  f'{s.actuator_delay} s; its body {body.count} balls of {body.ball_radius:.3f} m, '

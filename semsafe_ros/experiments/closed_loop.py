@@ -80,9 +80,8 @@ def controller_map(scene, semantic: bool = True):
 
 def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
     from semsafe_ros.control.actuation import ackermann_drive
-    from semsafe_ros.control.body import CarFootprint, critical_point
+    from semsafe_ros.control.body import critical_point, footprint_of
     from semsafe_ros.control.cbf_qp import CbfQpController, QpParams
-    from semsafe_ros.control.dynamics import Ackermann
     from semsafe_ros.control.nominal import PurePursuit
     from semsafe_ros.control.planner import AStarPlanner, GridParams, OccupancyGrid, path_length
     from semsafe_ros.control.recovery import BackUpRecovery, RecoveryParams
@@ -97,8 +96,8 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
                         config=cfg, start=start, with_camera=False)
     dyn = world.dyn
     # the car's barrier is that of its body balls (control.body), the others' of one ball
-    body = (CarFootprint.of(dyn.wheelbase, p.robot_radius) if isinstance(dyn, Ackermann)
-            else None)
+    body = footprint_of(dyn, p.robot_radius)
+    offsets = (0.0,) if body is None else body.offsets
     barrier = SafetyBarrier(gmap, BarrierParams(
         epsilon=p.epsilon, robot_radius=p.robot_radius if body is None else body.ball_radius,
         opacity_min=p.opacity_min, margin=p.margin))
@@ -122,10 +121,8 @@ def run_loop(scene, p: LoopParams, start=None, goal=None) -> LoopResult:
         x = world.x
         u_ref = pp(dyn, x, path)
         t0 = time.perf_counter()
-        if body is None:
-            bv, offset = barrier.evaluate(dyn.position(x)), 0.0
-        else:
-            bv, offset = critical_point(barrier.evaluate, x, body.offsets, dyn.z)
+        bv, offset = critical_point(barrier.evaluate, x, offsets, dyn.z)
+        if recovery is not None:
             u_ref = recovery.update(k * p.dt, x, u_ref, bv.bound_low, bv.grad, offset)
         r = ctrl.step(x, u_ref, bv, safety_offset=offset)
         ms.append((time.perf_counter() - t0) * 1e3)

@@ -136,8 +136,7 @@ class CbfControllerNode(Node):
                                                      P['progress_hold']))
         self.recovery = BackUpRecovery(self.dyn, RecoveryParams(
             hold_time=P['backup_hold'], back_distance=P['backup_distance'],
-            back_speed=P['backup_speed'], max_time=max(4.0, 2.0 * P['backup_distance']
-                                                       / P['backup_speed'])))
+            back_speed=P['backup_speed']))
         self.period = period
 
         self.odom = None        # cv.OdomState

@@ -88,9 +88,9 @@ class WorldConfig:
 def default_body(dyn: Dynamics, radius: float) -> RobotBody:
     """One ball for the point models; the Ackermann footprint as a row of balls whose
     rear edge sits behind the rear axle (the model's reference point)."""
-    if isinstance(dyn, Ackermann):   # the balls the controller's body rows see too
-        from semsafe_ros.control.body import CarFootprint
-        fp = CarFootprint.of(dyn.wheelbase, radius)
+    from semsafe_ros.control.body import footprint_of
+    fp = footprint_of(dyn, radius)   # the balls the controller's body rows see too
+    if fp is not None:
         return RobotBody.footprint(fp.length, fp.width, 0.0, rear_overhang=fp.rear_overhang,
                                    n=fp.count)
     return RobotBody.ball(radius)
